@@ -170,7 +170,8 @@ serve:
   max_message_mb: 4.0           # bigger request frames close the connection with 1009
   max_clients: 8                # more connections get HTTP 503
   device: auto                  # auto: cuda when available
-  compute_dtype: auto           # auto: bfloat16 on cuda (bf16 weights), the checkpoint's on cpu
+  compute_dtype: auto           # auto: bfloat16 on cuda, the checkpoint's on cpu
+  weights_dtype: auto           # auto: bf16 weights on cuda with bf16 matmuls; bfloat16 halves the memory
   compile: false                # torch.compile the joint layers and vision tower (GPU option)
   compile_mode: default         # reduce-overhead adds CUDA graphs
   use_ema: true                 # serve the checkpoint's EMA weights

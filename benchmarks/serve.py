@@ -127,6 +127,8 @@ def through_server(preset: str, dtype: str, args: argparse.Namespace, clients: i
     policy = policy_for(preset, dtype, args, cfg)
     reqs = requests_for(policy)
     window = args.load_seconds if clients > 1 else args.seconds
+    if args.compile:
+        policy.warmup()  # every batch size the server can form, as `warmup: true` does at start-up
     with RunningServer(policy, cfg) as server:
         conns = [PolicyClient(server.url) for _ in range(clients)]
         try:

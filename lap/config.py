@@ -703,7 +703,11 @@ class ServeConfig(Section):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where the model runs; auto: cuda when available."""
     compute_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
-    """Matmul dtype; auto: bfloat16 on cuda (weights cast to bf16 too), the checkpoint's setting on cpu."""
+    """Matmul dtype; auto: bfloat16 on cuda, the checkpoint's setting on cpu (bfloat16 with bf16 weights)."""
+    weights_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    """Parameter dtype; auto: bfloat16 when the matmuls run in bfloat16 on cuda (halves the weight reads),
+    else float32. bfloat16 on cpu halves the parameters (lap-3b: 6.7 GB, RSS 8.6 GB against 13.4) and needs
+    bf16 matmuls."""
     compile: bool = False
     """torch.compile each joint layer and the vision tower at start-up (GPU option)."""
     compile_mode: Literal["default", "reduce-overhead", "max-autotune-no-cudagraphs"] = "default"
@@ -733,6 +737,12 @@ class ServeConfig(Section):
     """Run one inference at start-up (allocation, compilation) before accepting clients."""
     safety: SafetyConfig = SafetyConfig()
     """Per-step and workspace limits on the served actions."""
+
+    @model_validator(mode="after")
+    def _weights_match_matmuls(self) -> ServeConfig:
+        if self.weights_dtype == "bfloat16" and self.compute_dtype == "float32":
+            raise ValueError("weights_dtype bfloat16 needs compute_dtype bfloat16 or auto, not float32")
+        return self
 
 
 # --------------------------------------------------------------------------------------------------

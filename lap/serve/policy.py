@@ -60,16 +60,26 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def serving_dtypes(cfg: ServeConfig, device: torch.device, checkpoint_dtype: str) -> tuple[str, str]:
+    """(compute dtype, weights dtype) of cfg's "auto"s on `device` for a checkpoint trained in checkpoint_dtype."""
+    compute = cfg.compute_dtype
+    if compute == "auto":
+        cpu_default = "bfloat16" if cfg.weights_dtype == "bfloat16" else checkpoint_dtype
+        compute = "bfloat16" if device.type == "cuda" else cpu_default
+    weights = cfg.weights_dtype
+    if weights == "auto":  # on cuda bf16 weights halve the reads; autocast would re-cast them every call
+        weights = "bfloat16" if device.type == "cuda" and compute == "bfloat16" else "float32"
+    return compute, weights
+
+
 def prepare_model(model: Any, cfg: ServeConfig) -> Any:
-    """The model in eval mode on the configured device, dtype and compilation (bf16 weights on cuda)."""
+    """The model in eval mode on the configured device, dtypes and compilation (bf16 weights on cuda)."""
     device = resolve_device(cfg.device)
-    dtype = cfg.compute_dtype
-    if dtype == "auto":
-        dtype = "bfloat16" if device.type == "cuda" else model.config.compute_dtype
-    model.config = model.config.model_copy(update={"compute_dtype": dtype})
+    compute, weights = serving_dtypes(cfg, device, model.config.compute_dtype)
+    model.config = model.config.model_copy(update={"compute_dtype": compute})
     model = model.to(device)
-    if device.type == "cuda" and dtype == "bfloat16":
-        model = model.to(torch.bfloat16)  # halves the weight reads; autocast would re-cast them every call
+    if weights == "bfloat16":
+        model = model.to(torch.bfloat16)
     model.eval().requires_grad_(False)
     if cfg.compile:
         for layer in model.layers:
@@ -138,6 +148,7 @@ class LapPolicy:
             "use_cache": self.cfg.use_cache,
             "device": self.device.type,
             "compute_dtype": mc.compute_dtype,
+            "weights_dtype": str(next(self.model.parameters()).dtype).removeprefix("torch."),
             "decode_text": self.cfg.decode_text,
             "default_frame": self.cfg.default_frame,
             "safety": self.cfg.safety.model_dump(mode="json"),
@@ -283,8 +294,13 @@ class LapPolicy:
         return response
 
     def warmup(self) -> None:
-        """One inference on an example observation (allocates buffers, triggers compilation)."""
-        self.infer(example_request(self.metadata))
+        """Inference on example observations: allocates buffers and, when compiled, compiles every batch
+        size the server can form (1..max_batch_size), so no client waits for a compilation."""
+        sizes = range(1, self.cfg.max_batch_size + 1) if self.cfg.compile else (1,)
+        for n in sizes:
+            for out in self.infer_batch([example_request(self.metadata, seed=i) for i in range(n)]):
+                if isinstance(out, ServeError):
+                    raise out
 
 
 def _rows(value: Any, rows: torch.Tensor) -> Any:

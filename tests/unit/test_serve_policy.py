@@ -8,6 +8,7 @@ import torch
 
 from lap.data.loader import Collator
 from lap.language_action import LapText, normalize, state_tokens
+from lap.serve.policy import serving_dtypes
 from lap.serve.protocol import RequestError
 from lap.serve.request import example_request, parse_request
 from tests.integration.serve_fixtures import serve_config, tiny_policy
@@ -77,6 +78,30 @@ def test_bfloat16_stays_close_to_float32():
     a, b = f32.infer(req)["actions"], bf16.infer(req)["actions"]
     scale = np.abs(a).max()
     assert np.abs(a - b).max() < 0.1 * scale
+
+
+def test_bfloat16_weights_stay_close_to_float32_and_imply_bf16_matmuls():
+    f32 = tiny_policy(serve_config(compute_dtype="float32"))
+    bf16 = tiny_policy(serve_config(weights_dtype="bfloat16"))  # what cuda's "auto" does, here on cpu
+    assert {p.dtype for p in bf16.model.parameters()} == {torch.bfloat16}
+    assert bf16.metadata["weights_dtype"] == "bfloat16" and bf16.metadata["compute_dtype"] == "bfloat16"
+    assert f32.metadata["weights_dtype"] == "float32"
+    req = example_request(f32.metadata, seed=2)
+    a, b = f32.infer(req)["actions"], bf16.infer(req)["actions"]
+    assert b.dtype == np.float32 and np.isfinite(b).all()
+    assert np.abs(a - b).max() < 0.1 * np.abs(a).max()
+
+
+def test_serving_dtypes_resolve_auto_per_device():
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert serving_dtypes(serve_config(), cpu, "float32") == ("float32", "float32")
+    assert serving_dtypes(serve_config(), cuda, "float32") == ("bfloat16", "bfloat16")
+    assert serving_dtypes(serve_config(compute_dtype="float32"), cuda, "float32") == ("float32", "float32")
+    assert serving_dtypes(serve_config(compute_dtype="bfloat16"), cpu, "float32") == ("bfloat16", "float32")
+    assert serving_dtypes(serve_config(weights_dtype="bfloat16"), cpu, "float32") == ("bfloat16", "bfloat16")
+    assert serving_dtypes(serve_config(weights_dtype="float32"), cuda, "float32") == ("bfloat16", "float32")
+    with pytest.raises(ValueError, match="weights_dtype bfloat16 needs compute_dtype bfloat16"):
+        serve_config(weights_dtype="bfloat16", compute_dtype="float32")
 
 
 def test_decoded_text_is_returned_on_request(policy):
