@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import logging
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -378,6 +379,15 @@ class _Stream(torch.utils.data.IterableDataset):
             )
 
 
+def _freeze_inherited(_worker_id: int) -> None:
+    """A forked loader worker starts with copies of every object of the parent, some of which need
+    threads that fork did not copy: a PyAV decoder left in a reference cycle (a LeRobot reader from
+    earlier work) that this process's garbage collector frees blocks forever in dav1d's
+    pthread_cond_destroy. Freezing the inherited objects keeps the worker from freeing any of them;
+    the parent owns them and frees them itself."""
+    gc.freeze()
+
+
 class ShardLoader:
     """Batches of one split for one rank, from `state` on (see the module docstring).
 
@@ -436,7 +446,10 @@ class ShardLoader:
             batch_size=None,
             num_workers=workers,
             prefetch_factor=self.cfg.prefetch_batches if workers else None,
+            worker_init_fn=_freeze_inherited if workers else None,
         )
+        if workers:
+            gc.collect()  # garbage is freed here, not in a forked worker (see _freeze_inherited)
         for batch, meta in loader:
             self.state = LoaderState(meta["epoch"], meta["end"])
             self._count_truncated(meta["truncated"])

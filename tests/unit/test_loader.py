@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import gc
+import os
+
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -74,6 +77,41 @@ def test_resume_gives_exactly_the_batches_of_an_uninterrupted_run(shards, tokeni
     )
     for (_, b1), (_, b2) in zip(run[3:9], _take(workers, 6), strict=True):
         assert torch.equal(b1.sample_key, b2.sample_key) and torch.equal(b1.images, b2.images)
+
+
+class _CollectingCollator(Collator):
+    """Runs the garbage collector in every call, i.e. inside the loader's worker processes."""
+
+    def __call__(self, rows):
+        gc.collect()
+        return super().__call__(rows)
+
+
+class _Finalized:
+    """Appends the pid of the process that frees it to a file."""
+
+    def __init__(self, path):
+        self.path, self.cycle = path, self
+
+    def __del__(self):
+        with open(self.path, "a") as f:
+            f.write(f"{os.getpid()}\n")
+
+
+@pytest.mark.timeout(120)  # without the fix a worker blocks forever
+def test_workers_never_free_objects_they_inherited_from_the_parent(shards, tokenizer, tmp_path):
+    """A forked worker that freed a PyAV decoder of the parent's deadlocked (its threads are not copied)."""
+    freed = tmp_path / "freed_by"
+    collator = _CollectingCollator(tokenizer, target_format_for("lap", shards), max_token_len=96)
+    cfg = LoaderConfig(batch_size=16, augment=False, num_workers=2)
+    gc.disable()  # keep the cycle alive until the loader forks, as a busy process would
+    try:
+        _Finalized(freed)  # garbage at once: only a collection frees it
+        assert len(_take(ShardLoader(shards, collator, cfg), 4)) == 4
+    finally:
+        gc.enable()
+    gc.collect()
+    assert freed.read_text().split() == [str(os.getpid())]
 
 
 def test_ranks_read_disjoint_rows_that_cover_the_split(shards, tokenizer):
