@@ -11,7 +11,8 @@ language_action:
   idle_translation_cm: 1.0
   idle_rotation_deg: 10.0
   state_bins: 256
-  default_alignment: flip_x
+  prompt_state: false           # no state tokens in the prompt (reference: with): the policy must look for the cube
+  default_alignment: flip_x     # rather than follow its own arm (docs/results.md: 13/20 without, 2/20 with)
 
 tracking:
   enabled: true
@@ -308,7 +309,7 @@ pretrain:
   val_splits: null
   val_sample_steps: 10
   checkpoint_every: 500         # paper: 1000
-  num_threads: 2                # one worker on both cores (the default run's setting; DDP x 2 is faster, see ray:)
+  num_threads: 1                # per rank: two 1-thread DDP ranks use both cores
   log_checkpoint: true
   optim:
     lr: 3.0e-3                  # paper: 1e-4; tiny models from scratch: 3e-3 reaches 1e-3's loss in half the steps
@@ -333,7 +334,7 @@ pretrain:
     find_unused_parameters: null
     backend: auto
   ray:
-    num_workers: 1              # one rank with num_threads 2; 2 DDP workers measured 1.3x faster (docs/results.md)
+    num_workers: 2              # 2 DDP ranks: 1.3x the samples/s of one 2-thread rank (benchmarks/train.py)
     use_gpu: false
     cpus_per_worker: 1          # Ray's reservation (the threads are num_threads): the driver keeps a budget
     storage_path: outputs/ray_results

@@ -70,6 +70,10 @@ class LanguageActionConfig(Section):
     """... and its rotation below this (L2, degrees). Idle samples are masked from the CE loss."""
     state_bins: int = Field(256, ge=2)
     """Number of bins over [-1, 1] for the state tokens in the prompt."""
+    prompt_state: bool = True
+    """State tokens in the robot-sample prompt (reference: yes). false: "Task: ...; Answer: " at training (the
+    loader drops them from the rows' prompts), evaluation and serving, so the policy must find the object in
+    the images rather than follow its own arm (docs/results.md measures both). VQA prompts keep theirs."""
     default_alignment: Literal["flip_x", "identity"] = "flip_x"
     """End-effector alignment A when an embodiment declares none (flip_x = 180 degrees about x)."""
     convention: Literal["exact", "reference"] = "exact"
@@ -216,6 +220,13 @@ class VisionConfig(Section):
     """Attention heads; must divide width."""
     pool: int = Field(1, gt=0)
     """Average-pool the patch grid by this factor before projecting (Gemma3: 4, so 896 px gives 256 tokens)."""
+    keypoints: bool = False
+    """Add the view's spatial-softmax keypoints (each tower channel's expected x, y over the patch grid),
+    projected to the VLM width, to every image token of the view. The CPU presets: a tower trained from
+    scratch otherwise tells the action expert what it sees, not where (docs/model.md). SigLIP and the
+    released checkpoints have no such layer."""
+    keypoint_temperature: float = Field(10.0, gt=0)
+    """Initial value of the learned softmax temperature of the keypoints (1 leaves them near the centre)."""
 
     @model_validator(mode="after")
     def _grid(self) -> VisionConfig:
@@ -293,6 +304,10 @@ class ModelConfig(Section):
     """Matmul dtype (bfloat16 runs under autocast; norms, softmax statistics and losses stay float32)."""
     compile: bool = False
     """torch.compile each joint layer and the vision tower (GPU)."""
+    init_std: float | None = Field(None, gt=0)
+    """Std of the normal initialisation of linear, conv and embedding weights when training from scratch.
+    None: fan_in ** -0.5 per layer (about Gemma's 0.02 at 2048 wide; 0.02 leaves a 64-wide model's
+    attention uniform for hundreds of steps, docs/model.md)."""
 
     @model_validator(mode="before")
     @classmethod

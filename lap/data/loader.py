@@ -44,7 +44,7 @@ from lap.config import LanguageActionConfig, LoaderConfig
 from lap.data.augment import augment_batch, augmentation_seed, make_generator
 from lap.data.samples import decode_jpeg, row_to_sample
 from lap.data.shards import load_manifest
-from lap.language_action import FastTokens, LapText, NoTarget, TargetFormat, Vla0Digits, state_tokens
+from lap.language_action import FastTokens, LapText, NoTarget, TargetFormat, Vla0Digits, drop_state, state_tokens
 from lap.types import Batch, LASample, Tokenizer
 
 logger = logging.getLogger(__name__)
@@ -93,6 +93,7 @@ class Collator:
         state_bins: int = 256,
         truncation: str = "count",
         pad_multiple: int | None = None,
+        prompt_state: bool = True,
     ) -> None:
         if truncation not in ("count", "error"):
             raise ValueError(f"truncation: expected 'count' or 'error', got {truncation!r}")
@@ -103,7 +104,7 @@ class Collator:
             )
         self.tokenizer, self.target_format = tokenizer, target_format
         self.max_token_len, self.action_horizon = max_token_len, action_horizon
-        self.state_bins, self.truncation = state_bins, truncation
+        self.state_bins, self.truncation, self.prompt_state = state_bins, truncation, prompt_state
         if pad_multiple is not None and pad_multiple < 1:
             raise ValueError(f"pad_multiple: expected a positive integer or None, got {pad_multiple}")
         self.pad_multiple = pad_multiple
@@ -114,9 +115,12 @@ class Collator:
         self.num_truncated = 0
 
     def prompt(self, s: LASample) -> str:
-        if s.is_vqa or not self._custom_prompt:
-            return s.prompt  # the LAP prompt, written when the shard was built
-        return self.target_format.prompt(s.instruction, s.frame, state_tokens(s.state, self.state_bins))
+        if s.is_vqa:
+            return s.prompt
+        if not self._custom_prompt:  # the LAP prompt, written when the shard was built
+            return s.prompt if self.prompt_state else drop_state(s.prompt)
+        tokens = state_tokens(s.state, self.state_bins) if self.prompt_state else None
+        return self.target_format.prompt(s.instruction, s.frame, tokens)
 
     def target_ids(self, s: LASample) -> list[int] | None:
         fmt, tok = self.target_format, self.tokenizer

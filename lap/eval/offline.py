@@ -141,6 +141,7 @@ def make_collator(policy: EvalPolicy, shards_dir: str | Path, lang: LanguageActi
         max_token_len=cfg.max_token_len,
         action_horizon=cfg.action_horizon,
         state_bins=lang.state_bins,
+        prompt_state=lang.prompt_state,
         truncation="count",
         pad_multiple=None if cfg.compile else PAD_MULTIPLE,
     )

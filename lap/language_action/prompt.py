@@ -2,6 +2,7 @@
 
 Formats (reference section 3):
 - robot sample:  "Task: {instruction}, predict the robot's action in the {frame phrase}; State: {tokens}; Answer: "
+  (without "State: {tokens}; " when language_action.prompt_state is false)
 - VQA sample:    "Task: {question}; Answer: "
 - motion-prediction VQA (two frames 2.5 s apart): "Task: {question}; State: {tokens}; Answer: "
 State tokens: the normalized 10-D state, each value cut into `bins` equal bins over [-1, 1]
@@ -9,6 +10,8 @@ State tokens: the normalized 10-D state, each value cut into `bins` equal bins o
 """
 
 from __future__ import annotations
+
+import re
 
 import numpy as np
 
@@ -63,11 +66,21 @@ def state_tokens(state_norm: np.ndarray, bins: int = 256) -> str | list[str]:
     return lines[0] if x.ndim == 1 else lines
 
 
-def build_prompt(instruction: str, frame: str, state_tokens: str, *, convention: str = "exact") -> str:
-    """The robot-sample prompt; `frame` is "base" or "end_effector" (convention: clean_instruction's)."""
+def build_prompt(instruction: str, frame: str, state_tokens: str | None, *, convention: str = "exact") -> str:
+    """The robot-sample prompt; `frame` is "base" or "end_effector" (convention: clean_instruction's);
+    state_tokens None leaves the state clause out (language_action.prompt_state: false)."""
     phrase = FRAME_PHRASES[check_frame(frame)]
     task = f"{clean_instruction(instruction, convention)}, predict the robot's action in the {phrase}"
-    return f"Task: {task}; State: {state_tokens}; Answer: "
+    state = f"State: {state_tokens}; " if state_tokens is not None else ""
+    return f"Task: {task}; {state}Answer: "
+
+
+_STATE_CLAUSE = re.compile(r"; State: [0-9 ]*; Answer: $")
+
+
+def drop_state(prompt: str) -> str:
+    """A robot-sample prompt without its state clause (unchanged when it has none)."""
+    return _STATE_CLAUSE.sub("; Answer: ", prompt)
 
 
 def vqa_question(rng: np.random.Generator, frame: str) -> str:

@@ -44,7 +44,7 @@ class TargetFormat:
     name: str = ""
     kind: Literal["text", "ids", "none"] = "none"
 
-    def prompt(self, instruction: str, frame: str, state_tokens: str) -> str:
+    def prompt(self, instruction: str, frame: str, state_tokens: str | None) -> str:
         return build_prompt(instruction, frame, state_tokens)
 
     def target_text(self, sample: LASample) -> str:

@@ -17,7 +17,7 @@ SO400M_224 = VisionConfig(image_size=224, patch_size=14, width=1152, depth=27, m
 """SigLIP So400m/14 at 224 px: 256 tokens per view (PaliGemma-3B)."""
 SO400M_896 = SO400M_224.model_copy(update={"image_size": 896, "pool": 4})
 """The same tower at 896 px, pooled 4 x 4 to 256 tokens per view (Gemma 3)."""
-CPU_VISION = VisionConfig(image_size=64, patch_size=16, width=32, depth=2, mlp_dim=128, num_heads=2)
+CPU_VISION = VisionConfig(image_size=64, patch_size=16, width=32, depth=2, mlp_dim=128, num_heads=2, keypoints=True)
 """64 px views in 16 patches; the CPU presets' tower."""
 
 PUBLISHED_VLM_PARAMS = {

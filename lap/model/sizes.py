@@ -42,12 +42,14 @@ def vlm_parameters(model: nn.Module) -> Iterator[tuple[str, nn.Parameter]]:
 
 def _matmul_weights(model: nn.Module) -> dict[str, int]:
     """Matmul weights per group of equal token counts (see flops_per_sample)."""
-    sums = dict.fromkeys(("vision", "projector", "vlm", "expert", "per_sample"), 0)
+    sums = dict.fromkeys(("vision", "projector", "per_view", "vlm", "expert", "per_sample"), 0)
     for name, module in model.named_modules():
         if not isinstance(module, nn.Linear | nn.Conv2d):
             continue
         if name.endswith("modulation") or ".time_" in name:
             key = "per_sample"
+        elif name == "projector.keypoints":
+            key = "per_view"
         else:
             key = {"vision_tower": "vision", "projector": "projector", "language_model": "vlm"}.get(
                 part_of(name + "."), "expert"
@@ -61,7 +63,8 @@ def forward_flops(model: nn.Module, num_text_tokens: int, *, num_answer_tokens: 
     kernels compute them): vision (tower + projector), layers (the joint layers, with the action in/out
     projections and the time MLP) and lm_head (the tied head over the answer tokens).
 
-    2 x matmul weights x tokens through them: vision tower: patches; projector: image tokens; VLM layers:
+    2 x matmul weights x tokens through them: vision tower: patches; projector: image tokens (its keypoints:
+    once per view, after 2 x patches x width x 2 for their coordinates); VLM layers:
     P = image tokens + L; expert layers and action in/out: A; adaRMS modulations and the time MLP: 1; the
     LM head: the answer tokens. Attention: 4 x S_q x S_k x heads x head_dim per layer (QK^T and AV), with
     S = P + A in the joint layers and the patch count in the vision tower.
@@ -73,6 +76,8 @@ def forward_flops(model: nn.Module, num_text_tokens: int, *, num_answer_tokens: 
     weights = _matmul_weights(model)
     vision = 2 * (weights["vision"] * cfg.num_views * patches + weights["projector"] * cfg.num_views * image_tokens)
     vision += cfg.num_views * v.depth * 4 * patches**2 * v.width
+    if v.keypoints:  # softmax-weighted grid coordinates, then one projection per view
+        vision += cfg.num_views * (2 * patches * v.width * 2 + 2 * weights["per_view"])
     layers = 2 * (weights["vlm"] * prefix + weights["expert"] * actions + weights["per_sample"])
     layers += cfg.vlm.depth * 4 * (prefix + actions) ** 2 * cfg.vlm.num_heads * cfg.vlm.head_dim
     lm_head = 2 * cfg.vlm.width * cfg.vocab_size * num_answer_tokens

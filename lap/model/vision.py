@@ -65,7 +65,7 @@ class VisionTower(nn.Module):
 
 
 class Projector(nn.Module):
-    """Patch features [N, P, W] to image tokens [N, P / pool^2, D]."""
+    """Patch features [N, P, W] to image tokens [N, P / pool^2, D], plus the view's keypoints when configured."""
 
     def __init__(self, cfg: VisionConfig, out_dim: int, *, gemma3: bool) -> None:
         super().__init__()
@@ -73,8 +73,25 @@ class Projector(nn.Module):
         self.pool = cfg.pool
         self.norm = RMSNorm(cfg.width) if gemma3 else None
         self.linear = nn.Linear(cfg.width, out_dim, bias=not gemma3)
+        self.keypoints = nn.Linear(2 * cfg.width, out_dim) if cfg.keypoints else None
+        self.keypoint_temperature = (
+            nn.Parameter(torch.empty(1)) if cfg.keypoints else None
+        )  # 1-D: FSDP2 shards no scalars
 
     def forward(self, feat_NPW: Tensor) -> Tensor:
+        tokens = self._tokens(feat_NPW)
+        if self.keypoints is None:
+            return tokens
+        return tokens + self.keypoints(self.keypoint_xy(feat_NPW).flatten(1))[:, None, :]
+
+    def keypoint_xy(self, feat_NPW: Tensor) -> Tensor:
+        """[N, W, 2]: each channel's softmax over the patch grid, as expected (x, y) in [-1, 1] (x right, y down)."""
+        weight_NPW = (feat_NPW * self.keypoint_temperature).softmax(dim=1)
+        axis = torch.linspace(-1.0, 1.0, self.grid, device=feat_NPW.device, dtype=weight_NPW.dtype)
+        xy_P2 = torch.stack(torch.meshgrid(axis, axis, indexing="xy"), dim=-1).reshape(-1, 2)
+        return torch.einsum("npw,pc->nwc", weight_NPW, xy_P2)
+
+    def _tokens(self, feat_NPW: Tensor) -> Tensor:
         if self.pool > 1:
             n, _, w = feat_NPW.shape
             grid_NWGG = feat_NPW.transpose(1, 2).reshape(n, w, self.grid, self.grid)

@@ -42,6 +42,12 @@ StreamInput = tuple[Tensor, Tensor | None, masks.Tokens]
 """(residual stream [B, T, width], adaRMS condition or None, token attributes)."""
 
 
+def init_std(module: nn.Linear | nn.Conv2d | nn.Embedding) -> float:
+    """fan_in ** -0.5: the input width of a linear layer or embedding row, channels x kernel of a conv."""
+    fan_in = module.embedding_dim if isinstance(module, nn.Embedding) else module.weight[0].numel()
+    return float(fan_in) ** -0.5
+
+
 class LapModel(nn.Module):
     """Build with `build_model`. Module tree: vision, projector, embed, layers[i].{vlm,expert}, vlm_norm,
     expert_norm, action_head. The VLM is vision + projector + embed + layers[i].vlm + vlm_norm."""
@@ -64,10 +70,11 @@ class LapModel(nn.Module):
             self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Normal(0, 0.02) weights, zero biases, norms at identity, adaRMS modulation at zero."""
+        """Normal weights (std config.init_std, else fan_in ** -0.5), zero biases, norms at identity, adaRMS
+        modulation at zero, positions at std 0.02, the keypoint temperature at its configured start."""
         for module in self.modules():
             if isinstance(module, nn.Linear | nn.Conv2d | nn.Embedding):
-                nn.init.normal_(module.weight, std=0.02)
+                nn.init.normal_(module.weight, std=self.config.init_std or init_std(module))
             if isinstance(module, nn.Linear | nn.Conv2d) and module.bias is not None:
                 nn.init.zeros_(module.bias)
             if isinstance(module, nn.LayerNorm):
@@ -79,6 +86,8 @@ class LapModel(nn.Module):
                 nn.init.zeros_(module.modulation.weight)
                 nn.init.zeros_(module.modulation.bias)
         nn.init.normal_(self.vision.pos_embed, std=0.02)
+        if self.projector.keypoint_temperature is not None:
+            nn.init.constant_(self.projector.keypoint_temperature, self.config.vision.keypoint_temperature)
 
     def attach_tokenizer(self, tokenizer: Tokenizer) -> None:
         """Take EOS/pad ids and the number/direction token classes from the tokenizer the data uses."""

@@ -212,7 +212,7 @@ class LapPolicy:
         if self.vla0 is not None:
             prompt = self.vla0.prompt(q.prompt)  # its training prompt: no state tokens, no frame
         else:
-            tokens = state_tokens(state_n, self.lang.state_bins)
+            tokens = state_tokens(state_n, self.lang.state_bins) if self.lang.prompt_state else None
             prompt = build_prompt(q.prompt, q.frame, tokens, convention=self.lang.convention)
         wrist = None if q.image_wrist is None else encode_jpeg(resize_with_pad(q.image_wrist, size), quality)
         horizon = self.model.config.action_horizon

@@ -84,6 +84,7 @@ def make_collator(job: TrainJob, assets: Assets) -> Collator:
         max_token_len=job.model.max_token_len,
         action_horizon=job.model.action_horizon,
         state_bins=job.language_action.state_bins,
+        prompt_state=job.language_action.prompt_state,
         truncation=job.loader.truncation,
         pad_multiple=None if job.model.compile else job.loader.pad_multiple,
     )

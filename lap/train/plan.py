@@ -388,8 +388,11 @@ class _KernelLog(torch.utils._python_dispatch.TorchDispatchMode):
 
     def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
         name = func.overloadpacket.__name__
-        if ("attention" in name and "backward" not in name) or name in ("_softmax", "_safe_softmax"):
-            self.ops.add(name)  # a fused kernel, or the math kernel's softmax (the CE's is _log_softmax)
+        fused = "attention" in name and "backward" not in name
+        if fused or (name in ("_softmax", "_safe_softmax") and args[0].dim() == 4):
+            # A fused kernel, or the math kernel's softmax over [B, heads, queries, keys] (the CE's is
+            # _log_softmax, the vision keypoints' is over [views, patches, channels]).
+            self.ops.add(name)
         return func(*args, **(kwargs or {}))
 
 

@@ -185,6 +185,22 @@ def test_lap_collation_tokens_masks_and_weights(shards, tokenizer):
     assert any(r["idle"] for r in rows) and (batch.tokens[~batch.token_valid] == tokenizer.pad_id).all()
 
 
+def test_prompts_without_state_tokens(shards, tokenizer):
+    rows = _train_rows(shards)[:16]
+    for fmt in (target_format_for("lap", shards), target_format_for("pi05_fast", shards)):
+        with_state = Collator(tokenizer, fmt, max_token_len=96)(rows)
+        without = Collator(tokenizer, fmt, max_token_len=96, prompt_state=False)(rows)
+        for b in range(len(rows)):
+            prompt = tokenizer.decode(without.tokens[b][without.token_valid[b] & ~without.target_mask[b]].tolist())
+            assert "State:" not in prompt and prompt.startswith("Task: ") and prompt.endswith("; Answer: ")
+            full = tokenizer.decode(
+                with_state.tokens[b][with_state.token_valid[b] & ~with_state.target_mask[b]].tolist()
+            )
+            assert "State:" in full and full.split("; State:")[0] == prompt.split("; Answer:")[0]
+            target = without.tokens[b][without.target_mask[b]].tolist()
+            assert target == with_state.tokens[b][with_state.target_mask[b]].tolist()  # only the prompt differs
+
+
 def test_fast_vla0_and_none_targets(shards, tokenizer):
     rows = _train_rows(shards)[:16]
     fast = target_format_for("pi05_fast", shards)

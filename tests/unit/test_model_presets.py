@@ -116,3 +116,33 @@ def test_meta_model_materializes_and_reinitializes():
     assert all(torch.isfinite(p).all() for p in model.parameters())
     loss, _ = model.compute_loss(synthetic_batch(model.config))
     assert torch.isfinite(loss)
+
+
+def test_initialization_scales_with_fan_in_unless_fixed():
+    def big_linears(model):
+        return [m for m in model.modules() if isinstance(m, torch.nn.Linear) and m.weight.numel() >= 4096]
+
+    for m in big_linears(build_model("tiny", "cpu")):
+        assert m.weight.std().item() == pytest.approx(m.in_features**-0.5, rel=0.1)
+    fixed = build_model(config.ModelConfig.model_validate({"preset": "tiny", "init_std": 0.02}), "cpu")
+    for m in big_linears(fixed):
+        assert m.weight.std().item() == pytest.approx(0.02, rel=0.1)
+
+
+def test_keypoints_follow_the_brightest_patch_and_only_the_cpu_towers_have_them():
+    model = build_model("tiny", "cpu")
+    proj, grid = model.projector, model.config.vision.image_size // model.config.vision.patch_size
+    assert proj.keypoints is not None and proj.keypoint_temperature.item() == model.config.vision.keypoint_temperature
+    feat = torch.zeros(1, grid * grid, model.config.vision.width)
+    row, col = grid - 1, 0  # bottom-left patch
+    feat[0, row * grid + col, 3] = 5.0
+    xy = proj.keypoint_xy(feat)[0, 3]
+    assert xy[0].item() < -0.9 and xy[1].item() > 0.9  # x right, y down, in [-1, 1]
+    assert proj.keypoint_xy(torch.zeros_like(feat)).abs().max() < 1e-6  # nothing stands out: the centre
+    moved = feat.roll(1, dims=1)  # the patch one to the right
+    assert proj.keypoint_xy(moved)[0, 3, 0] > xy[0]
+    tokens = proj(feat)
+    assert tokens.shape == (1, model.config.vision.num_tokens, model.config.vlm.width)
+    assert not torch.allclose(tokens, proj(moved))  # every token of the view carries where it is
+    for name in ("lap-3b", "lap-gemma3-4b"):
+        assert build_model(name, "meta").projector.keypoints is None

@@ -55,3 +55,12 @@ def test_bad_frame():
         pr.build_prompt("x", "wrist", "1")
     with pytest.raises(ValueError, match="frame"):
         pr.vqa_question(np.random.default_rng(0), "camera")
+
+
+def test_prompt_without_state():
+    with_state = pr.build_prompt("pick up the cup", "base", "1 2 3")
+    without = pr.build_prompt("pick up the cup", "base", None)
+    assert without == "Task: pick up the cup, predict the robot's action in the robot base frame; Answer: "
+    assert pr.drop_state(with_state) == without and pr.drop_state(without) == without
+    vqa = pr.build_vqa_prompt("where does the arm go", "1 2")
+    assert pr.drop_state(vqa) == "Task: where does the arm go; Answer: "  # the same clause in a VQA prompt

@@ -48,6 +48,19 @@ def test_the_batch_is_the_loaders_collation_of_the_training_prompt(policy):
     assert train_batch.tokens[0, :n].tolist() == ids
 
 
+def test_a_policy_trained_without_state_tokens_is_served_without_them(policy):
+    from lap.config import LanguageActionConfig
+    from lap.serve.policy import LapPolicy
+
+    lang = LanguageActionConfig(prompt_state=False)
+    stateless = LapPolicy(policy.model, policy.tokenizer, policy.norm, cfg=serve_config(), lang=lang)
+    q = parse_request(example_request(policy.metadata, seed=0))
+    prompt = stateless.to_sample(q).prompt
+    assert prompt == "Task: pick up the red cube, predict the robot's action in the robot base frame; Answer: "
+    training = Collator(policy.tokenizer, LapText(), max_token_len=128, prompt_state=False)
+    assert training.prompt(stateless.to_sample(q)) == prompt
+
+
 def test_a_missing_wrist_image_is_an_invalid_view(policy):
     req = example_request(policy.metadata)
     del req["observation"]["left_wrist_0_rgb"]
