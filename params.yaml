@@ -301,7 +301,7 @@ pretrain:
   vlm_weights: null             # HF checkpoint dir the VLM starts from (e.g. paligemma-3b-pt-224); null: random
   num_steps: 1500               # paper: 40,000
   global_batch_size: 32         # paper: 2048 (gradient accumulation fills the gap to micro x workers)
-  micro_batch_size: 32
+  micro_batch_size: 16          # per rank: 2 ranks x 16 = the global batch
   seed: 0
   log_every: 50
   val_every: 500                # val split and every held-out embodiment (eval/<embodiment>)
@@ -514,3 +514,5 @@ profiles:
       pretrain.ray.use_gpu: true
       pretrain.ray.num_workers: 8
       pretrain.ray.cpus_per_worker: 8
+      pretrain.global_batch_size: 256   # 8 ranks x micro-batch 2 x 16 accumulation steps
+      pretrain.micro_batch_size: 2      # the 27B's activations at 2 per rank (docs/scaling.md plans)

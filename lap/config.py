@@ -1081,6 +1081,15 @@ class TrainConfig(Section):
                 "micro_batch_size",
                 f"micro_batch_size ({self.micro_batch_size}) must divide global_batch_size ({self.global_batch_size})",
             )
+        ranks = self.ray.num_workers if self.executor == "ray" else 1
+        per_step = (self.micro_batch_size or 0) * ranks
+        if self.global_batch_size and per_step and self.global_batch_size % per_step:
+            raise FieldError(
+                "global_batch_size",
+                f"global_batch_size ({self.global_batch_size}) must be a multiple of micro_batch_size "
+                f"({self.micro_batch_size}) x ray.num_workers ({ranks}): each step takes a whole number of "
+                "micro-batches per rank",
+            )
         return self
 
     @property

@@ -125,6 +125,10 @@ def test_cli_profile_prints_dvc_arguments(repo_root):
         ({"shards": {"rows_per_shard": 100, "rows_per_group": 30}}, "shards.rows_per_group: rows_per_group (30) must"),
         ({"serve": {"safety": {"workspace_min": None}}}, "serve.safety.workspace_max: set both workspace_min and"),
         ({"pretrain": {"global_batch_size": 10, "micro_batch_size": 4}}, "pretrain.micro_batch_size: micro_batch"),
+        (
+            {"pretrain": {"global_batch_size": 32, "micro_batch_size": 32, "ray": {"num_workers": 2}}},
+            "pretrain.global_batch_size: global_batch_size (32) must be a multiple of micro_batch_size (32) x ray.num",
+        ),
         ({"sweep": {"grid": "nope"}}, "sweep.grid: grid 'nope' is not one of the grids"),
         ({"language_action": {"window_steps": 4}}, "language_action.window_seconds: set exactly one of"),
     ],
