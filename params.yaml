@@ -206,7 +206,7 @@ sim:
   training_embodiments: [panda, sawyer, iiwa]
   held_out_embodiments: [ur5e, kinova3]   # meta/lap.json held_out: true (eval / fine-tuning only); study: all five
   tasks: [lift]                 # the study profile adds stack (and pick_place is there for your own runs)
-  training_episodes: 40         # successful demos per (training arm, task): docs/results.md measures the lever
+  training_episodes: 60         # successful demos per (training arm, task): the wider lift placement needs more
   held_out_episodes: 10         # ... per (held-out arm, task): the eval shards and the fine-tuning data
   demo_noise:                   # DART: the expert's targets sent with a smooth random offset (training arms only)
     translation_m: 0.01         # so the demonstrations show how to get back on the path (docs/sim.md)
@@ -221,7 +221,7 @@ sim:
   progress: true
   closed_loop:
     num_trials: 20              # seeded trials per (embodiment, task)
-    actions_per_query: 8        # of each 16-step chunk (the reference's DROID client)
+    actions_per_query: 4        # of each 16-step chunk (reference DROID client: 8; docs/results.md: 4 doubles lap's success)
     time_limit_s: null          # null: the task's own (lift 10 s, stack and pick_place 16 s)
     seed: 1000                  # trial i starts from seed + i, the same for every policy
     num_videos: 2               # mp4s per (embodiment, task) when a video directory is given
@@ -258,7 +258,7 @@ evaluate:
     trials_per_task: 10
     trials:
       num_trials: 20            # per held-out (arm, task), as the paper
-      actions_per_query: 8
+      actions_per_query: 4        # = sim.closed_loop (docs/results.md measures 2, 4 and 8)
       time_limit_s: null        # null: the task's own (lift 10 s, stack 16 s)
       seed: 1000                # trial i starts from seed + i for every method; checked against the demos' seeds
       num_videos: 1             # mp4s per (embodiment, task) and method, logged to MLflow
@@ -347,7 +347,7 @@ pretrain:
   methods: [lap, pi05_fast, pi0, vla0]
   model_overrides:               # lambda: 0.8 LAP (model.language_loss_weight), 0.6 the replicated baselines (paper)
     pi05_fast: {language_loss_weight: 0.6}
-    vla0: {action_horizon: 10, max_token_len: 384, language_loss_weight: 0.6}   # 10-step chunks of 70 digit-coded integers
+    vla0: {action_horizon: 5, max_token_len: 256, language_loss_weight: 0.6}   # 5-step chunks of 35 digit-coded integers (reference: 10; half the step time)
   scaling_method: lap
   scaling_presets: []          # the model-size study (pretrain_scaling stage): the study profile sets it
   scaling_num_steps: 1000

@@ -685,8 +685,9 @@ class LoaderConfig(Section):
 class ClosedLoopConfig(Section):
     num_trials: int = Field(20, gt=0)
     """Seeded trials per (embodiment, task)."""
-    actions_per_query: int = Field(8, gt=0)
-    """Actions of each predicted chunk executed before the policy is queried again (reference: 8 of 16)."""
+    actions_per_query: int = Field(4, gt=0)
+    """Actions of each predicted chunk executed before the policy is queried again (reference: 8 of 16; 4 doubles
+    the tiny LAP's success on the seen arm, docs/results.md)."""
     time_limit_s: float | None = Field(None, gt=0)
     """Simulated seconds before a trial counts as failed. None: the task's own (lift 10, stack and pick_place 16)."""
     seed: int = Field(1000, ge=0)
@@ -1110,7 +1111,7 @@ def _pretrain_overrides() -> dict[str, dict[str, Any]]:
     # lambda 0.6 for the replicated baselines (the paper's appendix); LAP keeps model.language_loss_weight (0.8)
     return {
         "pi05_fast": {"language_loss_weight": 0.6},
-        "vla0": {"action_horizon": 10, "max_token_len": 384, "language_loss_weight": 0.6},
+        "vla0": {"action_horizon": 5, "max_token_len": 256, "language_loss_weight": 0.6},
     }
 
 
@@ -1121,7 +1122,7 @@ class PretrainConfig(TrainConfig):
     """Methods the pretrain stage trains (its DVC matrix): LAP and the three replicated baselines."""
     model_overrides: dict[str, dict[str, Any]] = Field(default_factory=_pretrain_overrides)
     """Per method, model keys that differ from the model section (pi05_fast and vla0: lambda 0.6 as the paper's
-    replicated baselines; vla0: 10-step chunks, 384 text tokens)."""
+    replicated baselines; vla0: 5-step chunks, 256 text tokens: the reference's 10 steps double the step time)."""
     scaling_method: ModelVariant = "lap"
     """Method of the model-size study (the pretrain_scaling stage)."""
     scaling_presets: tuple[str, ...] = ("scale-s", "scale-m", "scale-l")

@@ -60,8 +60,11 @@ TARGET_CACHE_SIZE = 65536
 # --------------------------------------------------------------------------------------------------
 
 
-def target_format_for(variant: str, shards_dir: str | Path, lang: LanguageActionConfig | None = None) -> TargetFormat:
-    """The VLM target of a model variant (ModelConfig.variant); FAST is loaded from the shards' tokenizers."""
+def target_format_for(
+    variant: str, shards_dir: str | Path, lang: LanguageActionConfig | None = None, *, horizon: int = 10
+) -> TargetFormat:
+    """The VLM target of a model variant (ModelConfig.variant); FAST is loaded from the shards' tokenizers.
+    `horizon`: the steps of the chunk VLA-0 writes (its model's action_horizon)."""
     if variant in ("lap", "lap_cotrain"):
         return LapText(lang)
     if variant == "pi05_fast":
@@ -69,7 +72,7 @@ def target_format_for(variant: str, shards_dir: str | Path, lang: LanguageAction
     if variant == "pi0":
         return NoTarget()
     if variant == "vla0":
-        return Vla0Digits(convention=lang.convention if lang is not None else "exact")
+        return Vla0Digits(horizon=horizon, convention=lang.convention if lang is not None else "exact")
     raise ValueError(f"variant: expected lap, lap_cotrain, pi05_fast, pi0 or vla0, got {variant!r}")
 
 

@@ -137,7 +137,7 @@ def make_collator(policy: EvalPolicy, shards_dir: str | Path, lang: LanguageActi
     fmt = policy.fast_tokenizer if cfg.variant == "pi05_fast" and policy.fast_tokenizer is not None else None
     return Collator(
         policy.tokenizer,
-        fmt or target_format_for(cfg.variant, shards_dir, lang),
+        fmt or target_format_for(cfg.variant, shards_dir, lang, horizon=cfg.action_horizon),
         max_token_len=cfg.max_token_len,
         action_horizon=cfg.action_horizon,
         state_bins=lang.state_bins,

@@ -66,7 +66,7 @@ def load_assets(job: TrainJob) -> Assets:
         shards_dir=shards,
         manifest=manifest,
         tokenizer=load_text_tokenizer(tokenizer_dir(job)),
-        target_format=target_format_for(job.method, shards, job.language_action),
+        target_format=target_format_for(job.method, shards, job.language_action, horizon=job.model.action_horizon),
         norm_stats_path=stats,
     )
 

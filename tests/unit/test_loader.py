@@ -221,6 +221,11 @@ def test_fast_vla0_and_none_targets(shards, tokenizer):
         prompt = tokenizer.decode(vla0.tokens[b][vla0.token_valid[b] & ~vla0.target_mask[b]].tolist())
         assert prompt.startswith("Analyze the input image") and "State:" not in prompt
     assert (vla0.ce_weight == 1).all()  # the digits describe the chunk, not the (idle) language-action
+    short = Collator(tokenizer, target_format_for("vla0", shards, horizon=5), max_token_len=256)(rows)
+    for b, row in enumerate(rows):  # the model's action_horizon: its first 5 steps, 35 integers
+        text = tokenizer.decode(short.tokens[b][short.target_mask[b]].tolist())
+        chunk = np.asarray(row["actions"], np.float64).reshape(16, 7)[:5]
+        assert np.abs(Vla0Digits(horizon=5).decode_text(text) - chunk).max() <= 1e-3 + 1e-6
     none = Collator(tokenizer, target_format_for("pi0", shards), max_token_len=96)(rows)
     assert (none.ce_weight == 0).all() and not none.target_mask.any() and (none.flow_weight == 1).all()
     with pytest.raises(ValueError, match="reserved ids"):
