@@ -1107,6 +1107,12 @@ def _ema_fits_the_run(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+REFERENCE_VLA0_MAX_TOKEN_LEN = 390
+"""The reference's vla0_replicated max_token_len (its 10 x 7 integers and prompt); language_action.convention
+reference requires it (Params._reference_vla0). Vla0Digits.REFERENCE_MAX_TOKEN_LEN is the same number (a test
+holds them equal)."""
+
+
 def _pretrain_overrides() -> dict[str, dict[str, Any]]:
     # lambda 0.6 for the replicated baselines (the paper's appendix); LAP keeps model.language_loss_weight (0.8)
     return {
@@ -1566,6 +1572,33 @@ class Params(Section):
         if self.finetune.mixture is not None and self.finetune.mixture not in self.data.mixtures:
             known = sorted(self.data.mixtures)
             raise ValueError(f"finetune.mixture {self.finetune.mixture!r} is not one of data.mixtures: {known}")
+        return self
+
+    @model_validator(mode="before")
+    @classmethod
+    def _reference_vla0_default(cls, raw: Any) -> Any:
+        """Without pretrain.model_overrides, the reference convention's VLA-0 is the reference's (10 steps, 390)."""
+        if not isinstance(raw, dict) or (raw.get("language_action") or {}).get("convention") != "reference":
+            return raw
+        pretrain = raw.get("pretrain") or {}
+        if not isinstance(pretrain, dict) or "model_overrides" in pretrain:
+            return raw
+        vla0 = {"action_horizon": 10, "max_token_len": REFERENCE_VLA0_MAX_TOKEN_LEN, "language_loss_weight": 0.6}
+        return {**raw, "pretrain": {**pretrain, "model_overrides": {**_pretrain_overrides(), "vla0": vla0}}}
+
+    @model_validator(mode="after")
+    def _reference_vla0(self) -> Params:
+        """language_action.convention reference trains VLA-0 as the reference does: 10-step chunks, 390 tokens."""
+        if self.language_action.convention != "reference" or "vla0" not in self.pretrain.methods:
+            return self
+        override = self.pretrain.model_overrides.get("vla0", {})
+        got = {key: override.get(key, getattr(self.model, key)) for key in ("action_horizon", "max_token_len")}
+        want = {"action_horizon": 10, "max_token_len": REFERENCE_VLA0_MAX_TOKEN_LEN}
+        if got != want:
+            raise FieldError(
+                "pretrain.model_overrides.vla0",
+                f"language_action.convention reference trains VLA-0 with {want} (vla0_replicated), got {got}",
+            )
         return self
 
 

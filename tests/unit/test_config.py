@@ -131,6 +131,10 @@ def test_cli_profile_prints_dvc_arguments(repo_root):
         ),
         ({"sweep": {"grid": "nope"}}, "sweep.grid: grid 'nope' is not one of the grids"),
         ({"language_action": {"window_steps": 4}}, "language_action.window_seconds: set exactly one of"),
+        (
+            {"language_action": {"convention": "reference"}, "pretrain": {"model_overrides": {"vla0": {}}}},
+            "pretrain.model_overrides.vla0: language_action.convention reference trains VLA-0 with {'action_horizon': 10",
+        ),
     ],
 )
 def test_cross_field_errors_name_the_field_not_only_the_section(raw, message):
@@ -156,3 +160,17 @@ def test_plain_config_check_validates_every_profile(tmp_path, repo_root):
     assert (
         "profiles.scaling: " in result.output and "model.preset: unknown model preset 'lap-gemma3-5b'" in result.output
     )
+
+
+def test_reference_convention_takes_the_reference_vla0():
+    from lap.language_action.targets import Vla0Digits
+
+    assert config.REFERENCE_VLA0_MAX_TOKEN_LEN == Vla0Digits.REFERENCE_MAX_TOKEN_LEN
+    vla0 = {"action_horizon": 10, "max_token_len": 390, "language_loss_weight": 0.6}
+    raw = {"language_action": {"convention": "reference"}, "pretrain": {"model_overrides": {"vla0": vla0}}}
+    assert config.validate_params(raw).pretrain.model_overrides["vla0"]["max_token_len"] == 390
+    without = {"language_action": {"convention": "reference"}, "pretrain": {"methods": ["lap", "pi0"]}}
+    assert config.validate_params(without).language_action.convention == "reference"  # no VLA-0 trained
+    implicit = config.validate_params({"language_action": {"convention": "reference"}})  # no overrides given
+    assert implicit.pretrain.model_overrides["vla0"] == vla0
+    assert config.validate_params({}).pretrain.model_overrides["vla0"]["max_token_len"] == 256  # exact: the CPU's
