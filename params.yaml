@@ -44,7 +44,9 @@ model:
   preset: tiny                  # architecture: `lap model info PRESET`; keys below override the preset
   variant: lap                  # lap | pi05_fast | pi0 | vla0 | lap_cotrain
   language_loss_weight: 0.8     # loss = flow + lambda * CE (paper: 0.8 pre-training, 0.4 fine-tuning)
-  knowledge_insulation: null    # null: the variant's default (on for lap, pi05_fast, lap_cotrain)
+  knowledge_insulation: false   # CPU default, every variant: a VLM from random weights has nothing to insulate (the paper:
+                                # "not required by LAP"; lap 15/30 off vs 1/30 on, docs/results.md); null: the variant's
+                                # default (on for lap, pi05_fast, lap_cotrain), as the paper; full-oxe and scaling set null
   attention: sdpa               # sdpa (any device) | flex (FlexAttention block masks, GPU)
   compute_dtype: float32        # bfloat16: autocast matmuls (norms and losses stay float32)
   compile: false                # torch.compile each joint layer (GPU)
@@ -489,6 +491,7 @@ profiles:
       shards.image_size: 224
       shards.num_samples: 10000000
       model.preset: lap-3b
+      model.knowledge_insulation: null   # the paper's: on for lap, pi05_fast, lap_cotrain
       model.compute_dtype: bfloat16
       pretrain.match_tokenizer_vocab: false
       pretrain.num_steps: 40000
@@ -509,6 +512,7 @@ profiles:
     set:
       pretrain.scaling_presets: [lap-gemma3-4b, lap-gemma3-12b, lap-gemma3-27b]
       pretrain.scaling_num_steps: 5000
+      model.knowledge_insulation: null
       model.compute_dtype: bfloat16
       pretrain.parallel.strategy: fsdp2
       pretrain.ray.use_gpu: true
