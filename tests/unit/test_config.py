@@ -76,6 +76,18 @@ def test_shipped_profiles_resolve(repo_root):
     )
 
 
+def test_embedded_default_trains_without_insulation_and_the_paper_profiles_with_it(repo_root):
+    from lap.train.driver import pretrain_model
+
+    params = config.load_params(repo_root / "params.yaml")
+    # the CPU VLM starts from random weights: nothing to insulate (docs/model.md)
+    assert not any(pretrain_model(params, m).insulate for m in params.pretrain.methods)
+    for profile in ("full-oxe", "scaling"):
+        paper = config.apply_profile(params, profile)
+        on = {m: pretrain_model(paper, m).insulate for m in ("lap", "pi05_fast", "pi0", "vla0", "lap_cotrain")}
+        assert on == {"lap": True, "pi05_fast": True, "pi0": False, "vla0": False, "lap_cotrain": True}, profile
+
+
 def test_bad_profiles_fail_with_the_key_path(repo_root):
     params = config.load_params(repo_root / "params.yaml")
     with pytest.raises(config.ConfigError, match="profiles.nope: no such profile; known: default"):

@@ -77,7 +77,7 @@ def test_config_rejects_unknown_names_and_overlap():
         validate_params({"sim": {"held_out_embodiments": ["panda"]}})
     with pytest.raises(ConfigError, match="fps must divide 500"):
         validate_params({"sim": {"fps": 30}})
-    assert validate_params({}).sim.closed_loop.actions_per_query == 8
+    assert validate_params({}).sim.closed_loop.actions_per_query == 4  # re-plan every 4 actions (docs/results.md)
 
 
 @pytest.mark.sim
