@@ -1111,6 +1111,8 @@ REFERENCE_VLA0_MAX_TOKEN_LEN = 390
 """The reference's vla0_replicated max_token_len (its 10 x 7 integers and prompt); language_action.convention
 reference requires it (Params._reference_vla0). Vla0Digits.REFERENCE_MAX_TOKEN_LEN is the same number (a test
 holds them equal)."""
+_REFERENCE_VLA0 = {"action_horizon": 10, "max_token_len": REFERENCE_VLA0_MAX_TOKEN_LEN, "language_loss_weight": 0.6}
+"""vla0_replicated's model keys: the reference convention's default, and the chunk it requires (horizon, length)."""
 
 
 def _pretrain_overrides() -> dict[str, dict[str, Any]]:
@@ -1583,8 +1585,8 @@ class Params(Section):
         pretrain = raw.get("pretrain") or {}
         if not isinstance(pretrain, dict) or "model_overrides" in pretrain:
             return raw
-        vla0 = {"action_horizon": 10, "max_token_len": REFERENCE_VLA0_MAX_TOKEN_LEN, "language_loss_weight": 0.6}
-        return {**raw, "pretrain": {**pretrain, "model_overrides": {**_pretrain_overrides(), "vla0": vla0}}}
+        overrides = {**_pretrain_overrides(), "vla0": dict(_REFERENCE_VLA0)}
+        return {**raw, "pretrain": {**pretrain, "model_overrides": overrides}}
 
     @model_validator(mode="after")
     def _reference_vla0(self) -> Params:
@@ -1592,8 +1594,8 @@ class Params(Section):
         if self.language_action.convention != "reference" or "vla0" not in self.pretrain.methods:
             return self
         override = self.pretrain.model_overrides.get("vla0", {})
-        got = {key: override.get(key, getattr(self.model, key)) for key in ("action_horizon", "max_token_len")}
-        want = {"action_horizon": 10, "max_token_len": REFERENCE_VLA0_MAX_TOKEN_LEN}
+        want = {key: _REFERENCE_VLA0[key] for key in ("action_horizon", "max_token_len")}
+        got = {key: override.get(key, getattr(self.model, key)) for key in want}
         if got != want:
             raise FieldError(
                 "pretrain.model_overrides.vla0",
