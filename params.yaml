@@ -210,10 +210,10 @@ sim:
   tasks: [lift]                 # the study profile adds stack (and pick_place is there for your own runs)
   training_episodes: 60         # successful demos per (training arm, task): the wider lift placement needs more
   held_out_episodes: 10         # ... per (held-out arm, task): the eval shards and the fine-tuning data
-  demo_noise:                   # DART: the expert's targets sent with a smooth random offset (training arms only)
-    translation_m: 0.01         # so the demonstrations show how to get back on the path (docs/sim.md)
-    rotation_deg: 3.0
-    correlation_s: 0.5
+  demo_noise:                   # DART: the expert's targets sent with a smooth random offset (training arms only);
+    translation_m: 0.0          # off in the default: at 1 cm / 3 degrees lap's language-actions pointed the right
+    rotation_deg: 0.0           # way 0.78 / 0.69 of the time (seen / held out), recorded clean 0.92 / 0.83, with
+    correlation_s: 0.5          # the same closed loop (docs/results.md, "Demonstrator noise")
   image_size: 64                # the CPU presets train at 64x64
   fps: 10                       # control = recording rate (divides the 500 Hz physics)
   seed: 0
@@ -245,7 +245,7 @@ evaluate:
     max_samples_per_split: 64   # robot rows from the start of val and of each eval/<embodiment> split
     batch_size: 32
     flow_steps: 10              # Euler steps of the sampled chunks (reference: 10)
-    decode_samples: 16          # greedy decodes per (split, dataset, embodiment) group (LAP variants)
+    decode_samples: 64          # greedy decodes per (split, dataset, embodiment) group (LAP variants): every row read
     decode_max_tokens: 64
     tsne_samples: 32            # answer embeddings per group for the t-SNE
     seed: 0                     # flow noise and times, the same for every method
@@ -349,7 +349,7 @@ pretrain:
   methods: [lap, pi05_fast, pi0, vla0]
   model_overrides:               # lambda: 0.8 LAP (model.language_loss_weight), 0.6 the replicated baselines (paper)
     pi05_fast: {language_loss_weight: 0.6}
-    vla0: {action_horizon: 5, max_token_len: 256, language_loss_weight: 0.6}   # 5-step chunks of 35 digit-coded integers (reference: 10; half the step time)
+    vla0: {action_horizon: 4, max_token_len: 256, language_loss_weight: 0.6}   # the 4 actions closed loop executes, as 28 digit-coded integers (reference: 10 steps at 2.5x the step time)
   scaling_method: lap
   scaling_presets: []          # the model-size study (pretrain_scaling stage): the study profile sets it
   scaling_num_steps: 1000

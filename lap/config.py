@@ -1119,7 +1119,7 @@ def _pretrain_overrides() -> dict[str, dict[str, Any]]:
     # lambda 0.6 for the replicated baselines (the paper's appendix); LAP keeps model.language_loss_weight (0.8)
     return {
         "pi05_fast": {"language_loss_weight": 0.6},
-        "vla0": {"action_horizon": 5, "max_token_len": 256, "language_loss_weight": 0.6},
+        "vla0": {"action_horizon": 4, "max_token_len": 256, "language_loss_weight": 0.6},
     }
 
 
@@ -1130,7 +1130,8 @@ class PretrainConfig(TrainConfig):
     """Methods the pretrain stage trains (its DVC matrix): LAP and the three replicated baselines."""
     model_overrides: dict[str, dict[str, Any]] = Field(default_factory=_pretrain_overrides)
     """Per method, model keys that differ from the model section (pi05_fast and vla0: lambda 0.6 as the paper's
-    replicated baselines; vla0: 5-step chunks, 256 text tokens: the reference's 10 steps double the step time)."""
+    replicated baselines; vla0: 4-step chunks (the actions closed loop executes per query), 256 text tokens: the
+    reference's 10 steps take 2.5x the step time)."""
     scaling_method: ModelVariant = "lap"
     """Method of the model-size study (the pretrain_scaling stage)."""
     scaling_presets: tuple[str, ...] = ("scale-s", "scale-m", "scale-l")

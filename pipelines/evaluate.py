@@ -29,11 +29,13 @@ import logging
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from lap.config import EvaluateConfig, Params, load_params
+from lap.data.blocks import task_runtime
 from lap.data.shard_files import load_manifest
 from lap.eval import analyses as an
 from lap.eval.closed_loop import ClosedLoopResult, PolicySource, TrialBlock, plan_blocks, run_blocks, summarize
@@ -55,6 +57,10 @@ logger = logging.getLogger("pipelines.evaluate")
 
 BLIND = "blind_expert"
 """The closed-loop yardstick: lap.sim.policies.BlindScriptedPolicy on the compared methods' trials."""
+
+
+T = TypeVar("T")
+U = TypeVar("U")
 
 
 def _load(ref: CheckpointRef, cfg: EvaluateConfig) -> Any:
@@ -118,8 +124,12 @@ def _closed_loop(
             embodiments=[(ref.embodiment, False)], num_trials=trials,
         )  # fmt: skip
     blocks = [b for plan in plans.values() for b in plan]
+    # Run grouped by (embodiment, task), so that a worker's next block reuses its open env; results in plan order.
+    order = sorted(range(len(blocks)), key=lambda i: (blocks[i].embodiment, blocks[i].task))
     start = time.perf_counter()
-    outcomes = iter(run_blocks(blocks, executor=cl.executor, num_cpus=cl.num_cpus, progress=cfg.progress))
+    ran = run_blocks([blocks[i] for i in order], executor=cl.executor, num_cpus=cl.num_cpus, progress=cfg.progress)
+    by_index = dict(zip(order, ran, strict=True))
+    outcomes = iter(by_index[i] for i in range(len(blocks)))
     logger.info("evaluate: %d closed-loop trials in %.0f s", sum(b.num_trials for b in blocks),
                 time.perf_counter() - start)  # fmt: skip
     return {
@@ -158,45 +168,83 @@ def check_trial_seeds(cfg: EvaluateConfig) -> dict[str, Any]:
 # -- per method: offline, t-SNE, the record --------------------------------------------------------------------
 
 
+def _beside(background: Callable[[], T], foreground: Callable[[], U], *, threaded: bool) -> tuple[T, U]:
+    """(background(), foreground()): the first on a thread while the second runs here when `threaded`, else one
+    after the other. An error in either is raised once both have finished."""
+    if not threaded:
+        return background(), foreground()
+    with ThreadPoolExecutor(1) as pool:
+        future = pool.submit(background)
+        front = foreground()
+        return future.result(), front
+
+
+def _offline_part(ref: CheckpointRef, cfg: EvaluateConfig, out: Path) -> dict[str, Any]:
+    """The model's share of a method's record: its offline metrics on the shards and the t-SNE of its answers
+    (run while the closed-loop trials use the other cores)."""
+    policy = _load(ref, cfg)
+    lang = policy.config.language_action
+    offline = evaluate_offline(policy, cfg.shards_dir, cfg.offline, lang, name=ref.method, progress=cfg.progress)
+    tsne, files = None, []
+    if offline.embeddings is not None and len(offline.embeddings.vectors) >= 3:
+        emb = offline.embeddings
+        tsne = an.tsne_analysis(emb.vectors, emb.embodiment, emb.seen, cfg.tsne)
+        folder = out / "methods" / ref.method
+        folder.mkdir(parents=True, exist_ok=True)
+        files.append(emb.save(folder / "embeddings.npz"))
+    return {"offline": offline, "tsne": tsne, "files": files, "num_parameters": policy.model.num_parameters(),
+            "weights": policy.weights, "step": policy.step,
+            "action_horizon": policy.model.config.action_horizon}  # fmt: skip
+
+
+def _offline_parts(
+    compared: Sequence[CheckpointRef], cfg: EvaluateConfig, out: Path
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """Every compared method's offline part, then the constant-chunk yardsticks at every horizon they predict."""
+    parts = {ref.method: _offline_part(ref, cfg, out) for ref in compared}
+    return parts, _constant_chunks(cfg, [p["action_horizon"] for p in parts.values()])
+
+
 def _compared(
-    ref: CheckpointRef, cfg: EvaluateConfig, out: Path, ml: EvalRuns, closed: ClosedLoopResult | None
-) -> dict[str, Any]:
+    ref: CheckpointRef, cfg: EvaluateConfig, out: Path, ml: EvalRuns, closed: ClosedLoopResult | None,
+    part: dict[str, Any],
+) -> dict[str, Any]:  # fmt: skip
     folder, videos = out / "methods" / ref.method, out / "videos" / ref.method
     with ml.child_run(ref.method, ref, METHOD_ROLE) as run_id:
-        policy = _load(ref, cfg)
-        lang = policy.config.language_action
-        offline = evaluate_offline(policy, cfg.shards_dir, cfg.offline, lang, name=ref.method, progress=cfg.progress)
-        tsne, files = None, []
-        if offline.embeddings is not None and len(offline.embeddings.vectors) >= 3:
-            emb = offline.embeddings
-            tsne = an.tsne_analysis(emb.vectors, emb.embodiment, emb.seen, cfg.tsne)
-            folder.mkdir(parents=True, exist_ok=True)
-            files.append(emb.save(folder / "embeddings.npz"))
-        record = evaluation_record(ref, num_parameters=policy.model.num_parameters(), offline=offline,
-                                   closed_loop=closed, tsne=tsne, weights=policy.weights)  # fmt: skip
+        record = evaluation_record(ref, num_parameters=part["num_parameters"], offline=part["offline"],
+                                   closed_loop=closed, tsne=part["tsne"], weights=part["weights"],
+                                   action_horizon=part["action_horizon"])  # fmt: skip
         path = _write_json(folder / EVALUATION_FILE, record)
-        ml.log(run_id, flat_metrics(record), [path, *files])
+        ml.log(run_id, flat_metrics(record), [path, *part["files"]])
         if videos.is_dir():
             ml.log(run_id, {}, [videos], "videos")
-    logger.info("evaluate: %s (%s weights of step %d) -> %s", ref.method, policy.weights["weights"], policy.step, path)
+    weights, step = part["weights"]["weights"], part["step"]
+    logger.info("evaluate: %s (%s weights of step %d) -> %s", ref.method, weights, step, path)
     return record
 
 
-def _yardsticks(cfg: EvaluateConfig, blind: ClosedLoopResult | None) -> dict[str, dict[str, Any]]:
-    """What a policy must beat: offline, the training split's mean chunk and the zero (mid-range) chunk predicted
-    for every row; in closed loop, the blind expert on the same trials."""
+def _constant_chunks(cfg: EvaluateConfig, horizons: Sequence[int]) -> dict[str, dict[str, Any]]:
+    """What a policy must beat offline: the training split's mean chunk and the zero (mid-range) chunk predicted
+    for every row; also over the first H steps only (`mean_chunk_h5`, ...) for each shorter horizon a compared
+    model predicts, so that each is read against a yardstick scored on its own steps."""
     import numpy as np
 
     from lap.language_action import NormStats
 
     norm = NormStats.load(Path(cfg.shards_dir) / "stats" / "global.json")
     mean = mean_training_chunk(cfg.shards_dir)
-    out = {
-        "mean_chunk": {"offline": evaluate_constant_chunk(mean, norm, cfg.shards_dir, cfg.offline).to_dict()},
-        "zero_chunk": {
-            "offline": evaluate_constant_chunk(np.zeros_like(mean), norm, cfg.shards_dir, cfg.offline).to_dict()
-        },
-    }
+    out = {}
+    for h in sorted({len(mean), *horizons}, reverse=True):
+        suffix = "" if h >= len(mean) else f"_h{h}"
+        for name, chunk in (("mean_chunk", mean), ("zero_chunk", np.zeros_like(mean))):
+            result = evaluate_constant_chunk(chunk, norm, cfg.shards_dir, cfg.offline, horizon=h)
+            out[f"{name}{suffix}"] = {"offline": result.to_dict(), "action_horizon": min(h, len(mean))}
+    return out
+
+
+def _yardsticks(constant: dict[str, dict[str, Any]], blind: ClosedLoopResult | None) -> dict[str, dict[str, Any]]:
+    """The constant chunks offline and, in closed loop, the blind expert on the same trials."""
+    out = dict(constant)
     if blind is not None:
         out[BLIND] = {"closed_loop": blind.to_dict()}
     return out
@@ -337,11 +385,20 @@ def run(params: Params) -> dict[str, Any]:
     ml = EvalRuns(params.tracking, _key(cfg, every), dataset)
     ml.start(cfg.preset, cfg)
     try:
-        closed = _closed_loop(compared, _finetune_refs(finetuned), cfg, out)
+        # With Ray, the trials (a task per core) are driven from a thread while this one computes every method's
+        # offline metrics, so no core waits for the other part; in process (executor local), one after the other.
+        cl = cfg.closed_loop
+        with task_runtime(cl.executor, cl.num_cpus):
+            closed, (parts, constant) = _beside(
+                lambda: _closed_loop(compared, _finetune_refs(finetuned), cfg, out),
+                lambda: _offline_parts(compared, cfg, out),
+                threaded=cl.enabled and cl.executor == "ray",
+            )
         records = {
-            ref.method: _compared(ml.with_experiment(ref), cfg, out, ml, closed.get(ref.method)) for ref in compared
+            ref.method: _compared(ml.with_experiment(ref), cfg, out, ml, closed.get(ref.method), parts[ref.method])
+            for ref in compared
         }
-        yardsticks = _yardsticks(cfg, closed.get(BLIND))
+        yardsticks = _yardsticks(constant, closed.get(BLIND))
         data_rows, compute_rows = _finetuned(finetuned, closed, ml)
         analyses = {
             "methods": list(cfg.methods),

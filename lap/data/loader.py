@@ -30,6 +30,7 @@ import dataclasses
 import gc
 import logging
 import time
+import weakref
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -367,14 +368,20 @@ class _UnitReader:
 
 
 class _ImageRing:
-    """Shared-memory image buffers that DataLoader workers decode into, reused round-robin.
+    """Shared-memory image buffers that DataLoader workers decode into, handed to the training process in place.
 
     A tensor a worker returns is copied into a new shared-memory segment, and creating and first touching
     one per batch cost about half as much as decoding the batch (benchmarks/loader.py): the workers then
-    ran at a third of their decode rate. Here each worker owns `slots` buffers made once; the training
-    process copies a batch's pixels out and frees the slot. A slot is reused only after that (`busy`);
-    with slots = prefetch + 1 the worker never waits, as it has at most `prefetch` batches outstanding.
+    ran at a third of their decode rate. Here each worker owns `slots` buffers made once, and the training
+    process gets its batch's pixels as a tensor over the buffer itself (no copy: at 224 px a copy was 13% of
+    the CPU of a 2-worker run). The slot is freed when the last tensor over it is gone (a finalizer on the
+    array the tensor's storage holds, so a slice of the images kept elsewhere keeps the slot too); a worker
+    reuses it only then (`busy`). With slots = prefetch + 2 and a consumer that holds a batch or two, the
+    worker never waits; a consumer that keeps many batches makes it wait up to WAIT_S per batch and then
+    send that batch's pixels the slow way (acquire returns None).
     """
+
+    WAIT_S = 0.02
 
     def __init__(self, num_workers: int, slots: int, batch_size: int, image_shape: tuple[int, ...]) -> None:
         shape = (num_workers, slots, batch_size, 2, *image_shape)
@@ -382,19 +389,26 @@ class _ImageRing:
         self.busy = torch.zeros((num_workers, slots), dtype=torch.int32).share_memory_()
         self.slots = slots
 
-    def acquire(self, worker: int, count: int) -> tuple[int, np.ndarray]:
-        """The slot for this worker's `count`-th batch and its buffer, once the training process has freed it."""
+    def acquire(self, worker: int, count: int) -> tuple[int, np.ndarray] | None:
+        """The slot for this worker's `count`-th batch and its buffer, once the training process has freed it;
+        None when it is still in use after WAIT_S."""
         slot = count % self.slots
+        deadline = time.monotonic() + self.WAIT_S
         while int(self.busy[worker, slot]):
+            if time.monotonic() > deadline:
+                return None
             time.sleep(0.0005)
         self.busy[worker, slot] = 1
         return slot, self.images[worker, slot].numpy()
 
     def take(self, worker: int, slot: int, rows: int) -> torch.Tensor:
-        """A copy of the batch's pixels; frees the slot."""
-        images = self.images[worker, slot, :rows].clone()
+        """The batch's pixels, in place; the slot is freed once no tensor refers to them."""
+        view = self.images[worker, slot, :rows].numpy()  # a new array object: the tensor's storage holds it
+        weakref.finalize(view, self._free, worker, slot)
+        return torch.from_numpy(view)
+
+    def _free(self, worker: int, slot: int) -> None:
         self.busy[worker, slot] = 0
-        return images
 
 
 class _Stream(torch.utils.data.IterableDataset):
@@ -453,10 +467,11 @@ class _Stream(torch.utils.data.IterableDataset):
             parts = [reader.table(u, plan.epoch).slice(a, b - a) for u, a, b in plan.pieces(lo, hi)]
             before = self.collator.num_truncated
             meta = {"epoch": plan.epoch, "start": lo, "end": hi}
-            if ring is None:
+            acquired = None if ring is None else ring.acquire(worker, i // num_workers)
+            if acquired is None:
                 batch = self.collator(pa.concat_tables(parts).to_pylist())
             else:
-                slot, out = ring.acquire(worker, i // num_workers)
+                slot, out = acquired
                 batch = self.collator(pa.concat_tables(parts).to_pylist(), images_out=out)
                 batch = _as_arrays(dataclasses.replace(batch, images=None))  # the pixels stay in the ring
                 meta |= {"worker": worker, "slot": slot}
@@ -545,7 +560,7 @@ class ShardLoader:
         workers = self.cfg.num_workers
         ring = None
         if workers and self.image_shape is not None:
-            ring = _ImageRing(workers, self.cfg.prefetch_batches + 1, self.cfg.batch_size, self.image_shape)
+            ring = _ImageRing(workers, self.cfg.prefetch_batches + 2, self.cfg.batch_size, self.image_shape)
         loader = torch.utils.data.DataLoader(
             self._stream(ring),
             batch_size=None,

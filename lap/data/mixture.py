@@ -55,7 +55,8 @@ def plan_mixture(
         if source.weight > 0 and steps == 0:
             raise ValueError(
                 f"source {source.name!r} has weight {source.weight:g} but no training steps "
-                "(all its episodes are held out, in validation, or skipped)"
+                "(all its episodes are held out, in validation, or skipped); a source that only evaluates or "
+                "fine-tunes (every episode held out) takes weight: 0"
             )
         weights[source.name] = source.weight * (steps if data.balance_weights else 1.0)
     total = sum(weights.values())

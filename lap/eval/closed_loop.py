@@ -34,7 +34,7 @@ class TaskSuccess:
     task: str
     seen: bool
     estimate: SuccessEstimate
-    trials: tuple[dict[str, Any], ...]  # seed, success, steps, seconds
+    trials: tuple[dict[str, Any], ...]  # seed, success, steps, seconds (simulated), wall_seconds (the trial's own)
     videos: tuple[str, ...]
 
     def to_dict(self) -> dict[str, Any]:
@@ -127,7 +127,7 @@ def chunk_policy(policy: EvalPolicy, cfg: ClosedLoopEvalConfig, lang: LanguageAc
     return ServedChunkPolicy(served.infer, frame=cfg.frame, name=name)
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=8)
 def _loaded(checkpoint: str, use_ema: bool) -> Any:
     from lap.train.checkpoint import load_policy
 
@@ -148,8 +148,39 @@ def _sim_policy(block: TrialBlock, policy: EvalPolicy | None, lang: LanguageActi
     return chunk_policy(loaded, block.cfg, loaded.config.language_action, block.method)
 
 
+class _EnvCache:
+    """The last SimEnv a worker process ran trials in, kept open for its next block of the same (embodiment, task,
+    image size, fps, rendering): building one costs ~4 s (robosuite's model compilation), a 10-trial block ~50 s.
+    Another key closes it first (one rendering env per process)."""
+
+    def __init__(self) -> None:
+        self.key: tuple | None = None
+        self.env: Any = None
+
+    def get(self, embodiment: Any, task: Any, *, image_size: int, fps: int, render: bool) -> Any:
+        from lap.sim.env import SimEnv
+
+        key = (embodiment.name, task.name, image_size, fps, render)
+        if key != self.key:
+            self.close()
+            self.env = SimEnv(embodiment, task, image_size=image_size, fps=fps, render=render)
+            self.key = key
+        return self.env
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+        self.env, self.key = None, None
+
+
+_ENVS = _EnvCache()
+
+
 def run_block(block: TrialBlock, policy: EvalPolicy | None = None, lang: LanguageActionConfig | None = None) -> list:
-    """The block's trials (lap.sim.closed_loop.TrialOutcome each), in seed order."""
+    """The block's trials (lap.sim.closed_loop.TrialOutcome each), in seed order.
+
+    A block with a PolicySource runs in an env kept open for the process's next block (_EnvCache: a Ray worker
+    keeps it; run_blocks closes it after in-process blocks); an in-process policy's block gets an env of its own."""
     import torch
 
     from lap.sim.closed_loop import evaluate
@@ -161,10 +192,12 @@ def run_block(block: TrialBlock, policy: EvalPolicy | None = None, lang: Languag
     trials = block.cfg.trials.model_copy(
         update={"seed": block.first_seed, "num_trials": block.num_trials, "num_videos": block.num_videos}
     )
+    embodiment, task = EMBODIMENTS[block.embodiment], TASKS[block.task]
+    size, fps = block.cfg.image_size, block.cfg.fps
+    env = _ENVS.get(embodiment, task, image_size=size, fps=fps, render=trials.render) if block.source else None
     out = evaluate(
-        _sim_policy(block, policy, lang), EMBODIMENTS[block.embodiment], TASKS[block.task], trials,
-        image_size=block.cfg.image_size, fps=block.cfg.fps, policy_name=block.method,
-        video_dir=block.video_dir if block.num_videos else None,
+        _sim_policy(block, policy, lang), embodiment, task, trials, image_size=size, fps=fps,
+        policy_name=block.method, video_dir=block.video_dir if block.num_videos else None, env=env,
     )  # fmt: skip
     return list(out.outcomes)
 
@@ -216,8 +249,12 @@ def run_blocks(
     if executor == "ray" and any(b.source is None for b in blocks):
         raise ValueError("closed loop: Ray workers load policies from a PolicySource; in-process policies run locally")
     fn = functools.partial(run_block, policy=policy, lang=lang) if executor == "local" else run_block
-    return run_tasks(fn, list(blocks), executor=executor, num_cpus=num_cpus, desc="closed-loop trials",
-                     progress=progress)  # fmt: skip
+    try:
+        return run_tasks(fn, list(blocks), executor=executor, num_cpus=num_cpus, desc="closed-loop trials",
+                         progress=progress)  # fmt: skip
+    finally:
+        if executor == "local":
+            _ENVS.close()  # this process may render with another env next (a Ray worker keeps its env)
 
 
 def pooled_estimate(tasks: Sequence[TaskSuccess], *, seed: int, method: str, which: str, confidence: float) -> Any:
@@ -245,7 +282,8 @@ def summarize(
         results.append(TaskSuccess(
             embodiment=name, task=task, seen=seen, estimate=estimate,
             trials=tuple({"seed": o.seed, "success": bool(o.success), "steps": int(o.steps),
-                          "seconds": float(o.seconds)} for o in outs),
+                          "seconds": float(o.seconds), "wall_seconds": round(float(o.wall_seconds), 3)}
+                         for o in outs),
             videos=tuple(o.video for o in outs if o.video),
         ))  # fmt: skip
         logger.info(

@@ -314,10 +314,11 @@ def mean_training_chunk(shards_dir: str | Path, max_rows: int | None = None) -> 
 
 
 def evaluate_constant_chunk(
-    chunk_AD: np.ndarray, norm: NormStats, shards_dir: str | Path, cfg: OfflineEvalConfig
+    chunk_AD: np.ndarray, norm: NormStats, shards_dir: str | Path, cfg: OfflineEvalConfig, *, horizon: int | None = None
 ) -> OfflineResult:
     """The chunk errors (normalized and physical) of predicting `chunk_AD` (normalized) for every row, on the same
-    rows, groups and pooling as evaluate_offline: the yardstick a model's offline error is read against."""
+    rows, groups and pooling as evaluate_offline: the yardstick a model's offline error is read against.
+    `horizon` scores the first steps only (a model with a shorter chunk, VLA-0's, is read against the same)."""
     groups, pooled, skipped = [], {True: Sums(), False: Sums()}, {}
     stats = norm["actions"]
     for split in evaluation_splits(shards_dir):
@@ -325,7 +326,7 @@ def evaluate_constant_chunk(
         seen = split == SEEN_SPLIT
         for (dataset, embodiment), members in _groups(samples).items():
             sums = Sums()
-            true = np.stack([s.actions for s in members]).astype(np.float64)
+            true = np.stack([s.actions for s in members]).astype(np.float64)[:, :horizon]
             pred = np.broadcast_to(np.asarray(chunk_AD, np.float64)[: true.shape[1]], true.shape)
             sums.add(chunk_errors(pred, true))
             sums.add(physical_errors(unnormalize(pred, stats), unnormalize(true, stats)))

@@ -31,7 +31,7 @@ YARDSTICKS = {
     "mean_chunk": "the training split's mean normalized chunk, for every row",
     "zero_chunk": "the zero (mid-range) normalized chunk, for every row",
 }
-"""What each yardstick row is (the evaluate stage's analyses.json `yardsticks`)."""
+"""What each yardstick row is (the evaluate stage's analyses.json `yardsticks`; `<name>_h<N>`: its first N steps)."""
 SUMMARY_METRICS = ("flow_loss", "ce_loss", "token_accuracy", "action_l2", "translation_error_m", "decode_exact")
 OFFLINE_COLUMNS = (
     "flow_loss", "ce_loss", "token_accuracy", "number_token_accuracy", "direction_token_accuracy", "action_l2",
@@ -198,7 +198,7 @@ def _comparison(data: ReportData, links: _Links) -> list[Block]:
         cl, offline = doc.get("closed_loop") or {}, (doc.get("offline") or {}).get("unseen") or {}
         seen, unseen = cl.get("seen"), cl.get("unseen")
         rows.append(
-            [name, YARDSTICKS.get(name, ""), _success(seen) if cl else "n/a", _interval(seen, "cp"),
+            [name, yardstick_description(name), _success(seen) if cl else "n/a", _interval(seen, "cp"),
              _interval(seen, "umau"), _success(unseen) if cl else "n/a", _interval(unseen, "cp"),
              _interval(unseen, "umau"), *(_num(offline.get(m)) for m in SUMMARY_METRICS), "n/a", "n/a"]
         )  # fmt: skip
@@ -239,6 +239,14 @@ def _closed_loop(data: ReportData, figure: str | None) -> list[Block]:
     if figure:
         blocks.append(Figure(figure, "Success rate per (embodiment, task) and pooled, with 95% intervals"))
     return blocks
+
+
+def yardstick_description(name: str) -> str:
+    """YARDSTICKS[name]; `mean_chunk_h4` is the mean chunk scored on the first 4 steps (a 4-step model's)."""
+    base, _, steps = name.rpartition("_h")
+    if base in YARDSTICKS and steps.isdigit():
+        return f"{YARDSTICKS[base]}, its first {steps} steps (read against models with {steps}-step chunks)"
+    return YARDSTICKS.get(name, "")
 
 
 def closed_loop_results(data: ReportData) -> dict[str, dict[str, Any] | None]:
@@ -362,7 +370,25 @@ def _stage_times(data: ReportData) -> list[Block]:
         "Wall time of each stage's work, from its manifest (interpreter start-up, a few seconds per stage, and "
         "the report itself are not included)."
     ))  # fmt: skip
-    return blocks + [Table(["stage", "seconds", "minutes"], rows, id="stage-times")]
+    blocks.append(Table(["stage", "seconds", "minutes"], rows, id="stage-times"))
+    return blocks + _trial_times(data)
+
+
+def _trial_times(data: ReportData) -> list[Block]:
+    """Closed-loop seconds per policy: the sum of its trials' own wall times (one core each, in parallel)."""
+    rows = []
+    for name, doc in closed_loop_results(data).items():
+        trials = [t for task in (doc or {}).get("tasks", []) for t in task["trials"]]
+        walls = [t["wall_seconds"] for t in trials if "wall_seconds" in t]
+        if walls:
+            rows.append([name, str(len(walls)), f"{sum(walls):.0f}", f"{sum(walls) / len(walls):.1f}"])
+    if not rows:
+        return []
+    return [
+        Paragraph("Closed-loop trials per policy: the sum of the trials' wall times (core-seconds; the trials run "
+                  "in parallel, one core each) and the mean per trial (a trial ends at success or the time limit)."),
+        Table(["policy", "trials", "core-seconds", "per trial"], rows, id="trial-times"),
+    ]  # fmt: skip
 
 
 def _reading(data: ReportData) -> list[Block]:
@@ -394,18 +420,32 @@ def significance_sentences(data: ReportData, confidence: float = 0.95) -> list[s
                 f"McNemar test): significant at {level}: {'; '.join(significant) or 'none'}. "
                 f"Not significant: {'; '.join(not_significant) or 'none'}."
             )
-    mean = (data.yardsticks.get("mean_chunk") or {}).get("offline", {}).get("unseen") or {}
-    if mean.get("action_mse") is not None:
-        below = [f"{r.method} {r.evaluation['offline']['unseen'].get('action_mse', float('nan')):.3g}"
-                 for r in data.methods if (r.evaluation["offline"]["unseen"].get("action_mse") or 1e9)
-                 < mean["action_mse"]]  # fmt: skip
-        above = [r.method for r in data.methods if r.method not in {b.split()[0] for b in below}]
+    mean = _mean_chunk_mse(data, None)
+    if mean is not None:
+        below, above = [], []
+        for r in data.methods:
+            horizon = r.evaluation.get("action_horizon")
+            own = _mean_chunk_mse(data, horizon) or mean
+            mse = r.evaluation["offline"]["unseen"].get("action_mse")
+            shown = f"{r.method} {mse:.3g}" + (f" (against {own:.3g} over its {horizon} steps)" if own != mean else "")
+            (below if mse is not None and mse < own else above).append(shown if mse is not None else r.method)
         out.append(
             f"Offline on the held-out embodiments, action_mse against the mean-chunk predictor's "
-            f"{mean['action_mse']:.3g}: below it {', '.join(below) or 'none'}; not below it "
+            f"{mean:.3g}: below it {', '.join(below) or 'none'}; not below it "
             f"{', '.join(above) or 'none'} (point estimates over the evaluated rows, not tested)."
         )
     return out or ["Nothing was evaluated in closed loop or offline."]
+
+
+def _mean_chunk_mse(data: ReportData, horizon: int | None) -> float | None:
+    """The mean-chunk predictor's held-out action_mse over `horizon` steps (None: the shards' whole chunk)."""
+    docs = [d for name, d in data.yardsticks.items() if name.startswith("mean_chunk")]
+    full = max((d.get("action_horizon") or 0 for d in docs), default=0)
+    for doc in docs:
+        h = doc.get("action_horizon")
+        if horizon is None and h in (None, full) or horizon is not None and h == horizon:
+            return (doc.get("offline", {}).get("unseen") or {}).get("action_mse")
+    return None
 
 
 # -- the report -----------------------------------------------------------------------------------------

@@ -134,11 +134,14 @@ def evaluation_record(
     closed_loop: ClosedLoopResult | None,
     tsne: dict[str, Any] | None,
     weights: dict[str, Any] | None = None,
+    action_horizon: int | None = None,
 ) -> dict[str, Any]:
-    """evaluation.json of one compared method; `weights`: which weights were evaluated (EMA or raw, step)."""
+    """evaluation.json of one compared method; `weights`: which weights were evaluated (EMA or raw, step);
+    `action_horizon`: the steps its chunks (and so its offline errors) cover."""
     return {
         "method": ref.method,
         "preset": ref.preset,
+        "action_horizon": action_horizon,
         "checkpoint": str(ref.path),
         "step": ref.step,
         "weights": weights,

@@ -9,6 +9,7 @@ the time limit. Trial i uses seed `cfg.seed + i`, so every policy meets the same
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
@@ -181,13 +182,25 @@ def evaluate(
     fps: int,
     policy_name: str = "policy",
     video_dir: str | Path | None = None,
+    env: SimEnv | None = None,
 ) -> EvalResult:
-    """`cfg.num_trials` seeded trials of `policy`; the first `cfg.num_videos` are saved as mp4 under video_dir."""
+    """`cfg.num_trials` seeded trials of `policy`; the first `cfg.num_videos` are saved as mp4 under video_dir.
+
+    `env`: an open SimEnv of this (embodiment, task, image size, fps, rendering) to run them in, left open (a
+    trial depends on its seed only: env.reset draws everything from it); None: one made and closed here."""
     if video_dir is not None and cfg.num_videos and not cfg.render:
         raise ValueError("closed_loop.num_videos > 0 needs closed_loop.render: true (videos show the camera images)")
     time_limit = cfg.time_limit_s if cfg.time_limit_s is not None else task.time_limit_s
     outcomes = []
-    with SimEnv(embodiment, task, image_size=image_size, fps=fps, render=cfg.render) as env:
+    owned = env is None
+    if env is None:
+        env = SimEnv(embodiment, task, image_size=image_size, fps=fps, render=cfg.render)
+    elif (env.embodiment.name, env.task.name, env.image_size, env.fps, env.render) != (
+        embodiment.name, task.name, image_size, fps, cfg.render
+    ):  # fmt: skip
+        given = f"{env.embodiment.name}/{env.task.name} at {env.image_size} px, {env.fps} fps, render={env.render}"
+        raise ValueError(f"evaluate: the env given is {given}, not the trials' {embodiment.name}/{task.name}")
+    with env if owned else contextlib.nullcontext(env):
         for i in range(cfg.num_trials):
             seed = cfg.seed + i
             video = None

@@ -1,7 +1,9 @@
 """Acceptance of docs/your-data.md, with the commands a user types: a LeRobot dataset with a flat joint-only
-observation.state and a URDF goes through `lap inspect --suggest`, an entry pasted into params.yaml, a real
-`dvc exp run -S finetune.mixture=...` of the finetune stage (the finetune stage builds the mixture's stats and
-shards) and a short fine-tune, in a temporary copy of the repository."""
+observation.state and a URDF goes through `lap inspect --suggest`, an entry pasted into params.yaml, and a short
+fine-tune both ways the guide describes, in a temporary copy of the repository: a real `dvc exp run -S
+finetune.mixture=...` of the finetune stage (which builds the mixture's own stats and shards), and a real `dvc exp
+run -S data.mixture=...` that puts the dataset into the pre-training mixture as a held-out embodiment (the stats
+and shards stages rebuild, pre-training runs without it, fine-tuning reads its eval split)."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from lap.data.synthetic_sources import write_sim_like_dataset
 from tests.unit.layout_fixtures import write_arm6_dataset
 from tests.unit.shard_fixtures import cached_build
 
@@ -44,6 +47,9 @@ def test_joint_only_lerobot_dataset_to_a_finetuned_checkpoint(repo_root, tmp_pat
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "PYTHONPATH": str(repo)}
     # The user's dataset (as fetched from the hub) and the arm's URDF, under data/raw.
     write_arm6_dataset(repo / "data" / "raw" / "arm6")
+    # Robot data to pre-train on beside it (the paper's setting: the new embodiment is held out of pre-training).
+    simlike = repo / "data" / "raw" / "simlike" / "panda__lift"
+    write_sim_like_dataset(simlike, embodiment="panda", num_episodes=6, seed=1)
     # 1. lap inspect --suggest proposes the entry; it is pasted into params.yaml with a mixture that reads it.
     suggestion = _run(
         [sys.executable, "-m", "lap.cli", "inspect", "data/raw/arm6", "--suggest", "--model", "data/raw/arm6.urdf",
@@ -53,6 +59,10 @@ def test_joint_only_lerobot_dataset_to_a_finetuned_checkpoint(repo_root, tmp_pat
     params = yaml.safe_load((repo / "params.yaml").read_text())
     params["data"]["entries"] = yaml.safe_load(suggestion)
     params["data"]["mixtures"]["arm6_demo"] = [{"name": "arm6_demo", "path": "data/raw/arm6", "entry": "arm6_demo"}]
+    params["data"]["mixtures"]["with_arm6"] = [
+        {"name": "simlike", "path": "data/raw/simlike", "entry": "sim"},
+        {"name": "arm6_demo", "path": "data/raw/arm6", "entry": "arm6_demo", "weight": 0.0},  # held out: no training
+    ]
     local = {"executor": "local", "progress": False}
     params["stats"].update(local)
     params["shards"].update(local, fast_fit_rows=500)
@@ -95,3 +105,18 @@ def test_joint_only_lerobot_dataset_to_a_finetuned_checkpoint(repo_root, tmp_pat
     shown = json.loads(_run([sys.executable, "-m", "dvc", "exp", "show", "--json"], repo, env))
     experiments = [rev for head in shown for exp in head.get("experiments") or [] for rev in exp["revs"]]
     assert [e["data"]["params"]["params.yaml"]["data"]["finetune"]["mixture"] for e in experiments] == ["arm6_demo"]
+    # 4. The dataset in the pre-training mixture, held out: `dvc exp run -S data.mixture=...` reruns stats, shards
+    # and pretrain@lap (DVC sees the changed params), then fine-tunes on the shards' eval/arm6_follower split.
+    _run([sys.executable, "-m", "dvc", "exp", "run", "finetune@lap-4", "-S", "data.mixture=with_arm6",
+          "-S", "data.held_out_embodiments=[arm6_follower]", "-S", "finetune.mixture=null"], repo, env)  # fmt: skip
+    stats = json.loads((repo / "outputs/stats/manifest.json").read_text())
+    assert stats["global"]["sources"] == ["simlike"] and "arm6_demo" in stats["sources"]  # held out of the global
+    shards = json.loads((repo / "outputs/shards/manifest.json").read_text())
+    rows = shards["sources"]["arm6_demo"]["rows"]
+    assert rows.get("eval/arm6_follower", 0) > 0 and rows.get("train", 0) == 0, rows  # held out of pre-training
+    assert shards["sources"]["simlike"]["rows"]["train"] > 0
+    pretrained = json.loads((repo / "outputs/pretrain/lap-tiny.json").read_text())
+    assert pretrained["step"] == 3
+    manifest = json.loads((repo / "outputs" / "finetune" / "lap-tiny-arm6_follower-4.json").read_text())
+    assert manifest["step"] == 3 and manifest["mixture"] is None and len(manifest["train_episodes"]) == 4
+    assert manifest["pretrained_checkpoint"] == pretrained["checkpoint"]

@@ -26,6 +26,7 @@ def build_sim_shards(
     held_out_episodes=2,
     demo_noise=None,
     executor="local",
+    val_fraction=0.025,
 ):
     """Record simulator demonstrations and build their stats and shards with the stages' own functions."""
     from pipelines import shards, sim, stats
@@ -35,7 +36,11 @@ def build_sim_shards(
         training_episodes=training_episodes, held_out_episodes=held_out_episodes, executor=executor, progress=False,
         demo_noise=demo_noise or {},
     ))  # fmt: skip
-    data = DataConfig(mixture="sim", mixtures={"sim": [{"name": "sim", "path": str(root / "sim"), "entry": "sim"}]})
+    data = DataConfig(
+        mixture="sim",
+        mixtures={"sim": [{"name": "sim", "path": str(root / "sim"), "entry": "sim"}]},
+        val_fraction=val_fraction,
+    )
     stats.run(data, StatsConfig(out_dir=str(root / "stats"), executor="local", progress=False))
     shards.run(
         data,

@@ -64,7 +64,9 @@ def _closed(method: str) -> ClosedLoopResult:
     tasks = []
     for emb, seen, k in (("panda", True, SUCCESSES[method][0]), ("ur5e", False, SUCCESSES[method][1])):
         est = estimate_success(k, 5, u=randomization(1000, method, emb, "lift"))
-        trials = tuple({"seed": 1000 + i, "success": i < k, "steps": 40, "seconds": 4.0} for i in range(5))
+        trials = tuple(
+            {"seed": 1000 + i, "success": i < k, "steps": 40, "seconds": 4.0, "wall_seconds": 2.5} for i in range(5)
+        )
         tasks.append(TaskSuccess(embodiment=emb, task="lift", seen=seen, estimate=est, trials=trials, videos=()))
     pooled = {w: pooled_estimate([t for t in tasks if t.seen == (w == "seen")], seed=1000, method=method, which=w,
                                  confidence=0.95) for w in ("seen", "unseen")}  # fmt: skip
@@ -170,6 +172,7 @@ def test_report_reads_the_numbers_learning_curves_and_stage_times(reported) -> N
     assert Path(paths["figure_learning"]).is_file()
     times = md.split("## Where the time went")[1]
     assert "| pretrain@lap-tiny | 300 | 5.0 |" in times and "| total | 620 | 10.3 |" in times
+    assert "| lap | 10 | 25 | 2.5 |" in times  # closed loop: 2 arms x 5 trials of 2.5 s each
 
 
 def test_report_is_logged_to_mlflow(reported) -> None:

@@ -40,6 +40,10 @@ def test_the_mean_chunk_is_the_train_splits_mean_and_is_scored_like_a_model(shar
     assert {"translation_error_m", "rotation_error_rad", "gripper_error", "action_l2"} <= set(result.unseen)
     zero = evaluate_constant_chunk(np.zeros_like(mean), norm, shards, cfg)
     assert zero.unseen["action_mse"] == pytest.approx(float((truth.astype(np.float64) ** 2).mean()), rel=1e-6)
+    # Read against a 5-step model (VLA-0 has a short chunk), the mean chunk is scored on the same first 5 steps.
+    short = evaluate_constant_chunk(mean, norm, shards, cfg, horizon=5)
+    first = chunk_errors(np.broadcast_to(mean[:5], truth[:, :5].shape), truth[:, :5])["action_mse"].mean()
+    assert short.unseen["action_mse"] == pytest.approx(first, rel=1e-9) != result.unseen["action_mse"]
 
 
 def test_trial_seeds_that_a_demonstration_was_recorded_from_are_refused(tmp_path):
@@ -70,7 +74,10 @@ def test_trial_blocks_give_the_same_outcomes_in_process_and_as_ray_tasks():
     assert [(b.first_seed, b.num_trials) for b in blocks] == [(77, 2), (79, 1)]
     local = summarize(blocks, run_blocks(blocks, executor="local"))
     remote = summarize(blocks, run_blocks(blocks, executor="ray", num_cpus=2))
-    assert local.to_dict() == remote.to_dict()
+    local_doc, remote_doc = local.to_dict(), remote.to_dict()
+    for doc in (local_doc, remote_doc):  # each trial's own wall time differs between runs; everything else is equal
+        assert all(t.pop("wall_seconds") > 0 for task in doc["tasks"] for t in task["trials"])
+    assert local_doc == remote_doc
     assert [t["seed"] for t in local.tasks[0].trials] == [77, 78, 79]
     with pytest.raises(ValueError, match="Ray workers load policies from a PolicySource"):
         run_blocks([b.__class__(**{**b.__dict__, "source": None}) for b in blocks], executor="ray")

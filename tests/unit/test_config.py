@@ -145,7 +145,8 @@ def test_cli_profile_prints_dvc_arguments(repo_root):
         ({"language_action": {"window_steps": 4}}, "language_action.window_seconds: set exactly one of"),
         (
             {"language_action": {"convention": "reference"}, "pretrain": {"model_overrides": {"vla0": {}}}},
-            "pretrain.model_overrides.vla0: language_action.convention reference trains VLA-0 with {'action_horizon': 10",
+            "pretrain.model_overrides.vla0: language_action.convention reference trains VLA-0 with "
+            "{'action_horizon': 10",
         ),
     ],
 )

@@ -115,18 +115,36 @@ def test_workers_never_free_objects_they_inherited_from_the_parent(shards, token
 
 
 def test_workers_batches_equal_in_process_ones_while_reusing_their_buffers(shards, tokenizer):
-    """Workers decode into shared buffers reused round-robin (3 per worker here); 2 epochs reuse each many times."""
+    """Workers decode into shared buffers (4 per worker here) that the batches use in place; consumed one at a
+    time, 2 epochs reuse each buffer many times, and a slice kept from every batch keeps its buffer (and
+    its pixels) until it is dropped."""
     cfg = LoaderConfig(batch_size=16, augment=False, vqa=True)
     fields = ("sample_key", "images", "image_valid", "tokens", "token_valid", "target_mask", "actions", "is_vqa")
     ours = list(ShardLoader(shards, _collator(tokenizer, shards), cfg, epochs=2, drop_last=False))
     loader = ShardLoader(
         shards, _collator(tokenizer, shards), cfg.model_copy(update={"num_workers": 2}), epochs=2, drop_last=False
     )
-    theirs = list(loader)
-    assert len(theirs) == len(ours) > 4 * 3 and theirs[-1].batch_size < 16  # a short last batch too
-    for b1, b2 in zip(ours, theirs, strict=True):
+    count, kept = 0, []
+    for b1, b2 in zip(ours, loader, strict=True):
         for field in fields:
             assert torch.equal(getattr(b1, field), getattr(b2, field)), field
+        if count % 5 == 0:
+            kept.append((count, b2.images[-1]))  # a view into the worker's buffer outlives its batch
+        count += 1
+    assert count == len(ours) > 4 * 3 and ours[-1].batch_size < 16  # a short last batch too
+    for i, image in kept:
+        assert torch.equal(image, ours[i].images[-1]), i
+
+
+def test_a_consumer_that_keeps_every_batch_gets_them_all(shards, tokenizer):
+    """list(loader) holds every buffer: the workers then send the pixels the slow way, never wait forever."""
+    cfg = LoaderConfig(batch_size=16, augment=False)
+    ours = list(ShardLoader(shards, _collator(tokenizer, shards), cfg, epochs=2, drop_last=False))
+    theirs = list(ShardLoader(shards, _collator(tokenizer, shards), cfg.model_copy(update={"num_workers": 2}),
+                              epochs=2, drop_last=False))  # fmt: skip
+    assert len(theirs) == len(ours) > 2 * 4
+    for b1, b2 in zip(ours, theirs, strict=True):
+        assert torch.equal(b1.images, b2.images) and torch.equal(b1.tokens, b2.tokens)
 
 
 def test_collating_into_a_used_buffer_blanks_missing_views(shards, tokenizer):
