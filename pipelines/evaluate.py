@@ -40,7 +40,7 @@ from lap.data.shard_files import load_manifest
 from lap.eval import analyses as an
 from lap.eval.closed_loop import ClosedLoopResult, PolicySource, TrialBlock, plan_blocks, run_blocks, summarize
 from lap.eval.offline import evaluate_constant_chunk, evaluate_offline, mean_training_chunk
-from lap.eval.report import ANALYSES_FILE, EVALUATION_FILE, METHOD_ROLE
+from lap.eval.report import ANALYSES_FILE, EVALUATION_FILE, METHOD_ROLE, yardstick_name
 from lap.eval.runs import (
     CheckpointRef,
     compared_checkpoints,
@@ -225,8 +225,8 @@ def _compared(
 
 def _constant_chunks(cfg: EvaluateConfig, horizons: Sequence[int]) -> dict[str, dict[str, Any]]:
     """What a policy must beat offline: the training split's mean chunk and the zero (mid-range) chunk predicted
-    for every row; also over the first H steps only (`mean_chunk_h5`, ...) for each shorter horizon a compared
-    model predicts, so that each is read against a yardstick scored on its own steps."""
+    for every row; also over the first H steps only for each shorter horizon a compared model predicts
+    (`mean_chunk_h4`, ...: lap.eval.report.yardstick_name), so that each is read against its own steps."""
     import numpy as np
 
     from lap.language_action import NormStats
@@ -234,11 +234,10 @@ def _constant_chunks(cfg: EvaluateConfig, horizons: Sequence[int]) -> dict[str, 
     norm = NormStats.load(Path(cfg.shards_dir) / "stats" / "global.json")
     mean = mean_training_chunk(cfg.shards_dir)
     out = {}
-    for h in sorted({len(mean), *horizons}, reverse=True):
-        suffix = "" if h >= len(mean) else f"_h{h}"
-        for name, chunk in (("mean_chunk", mean), ("zero_chunk", np.zeros_like(mean))):
+    for h in sorted({len(mean), *(min(h, len(mean)) for h in horizons)}, reverse=True):
+        for base, chunk in (("mean_chunk", mean), ("zero_chunk", np.zeros_like(mean))):
             result = evaluate_constant_chunk(chunk, norm, cfg.shards_dir, cfg.offline, horizon=h)
-            out[f"{name}{suffix}"] = {"offline": result.to_dict(), "action_horizon": min(h, len(mean))}
+            out[yardstick_name(base, h, len(mean))] = {"offline": result.to_dict(), "action_horizon": h}
     return out
 
 

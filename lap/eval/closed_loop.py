@@ -194,7 +194,9 @@ def run_block(block: TrialBlock, policy: EvalPolicy | None = None, lang: Languag
     )
     embodiment, task = EMBODIMENTS[block.embodiment], TASKS[block.task]
     size, fps = block.cfg.image_size, block.cfg.fps
-    env = _ENVS.get(embodiment, task, image_size=size, fps=fps, render=trials.render) if block.source else None
+    env = None
+    if block.source is not None:
+        env = _ENVS.get(embodiment, task, image_size=size, fps=fps, render=trials.render)
     out = evaluate(
         _sim_policy(block, policy, lang), embodiment, task, trials, image_size=size, fps=fps,
         policy_name=block.method, video_dir=block.video_dir if block.num_videos else None, env=env,

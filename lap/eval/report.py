@@ -241,6 +241,12 @@ def _closed_loop(data: ReportData, figure: str | None) -> list[Block]:
     return blocks
 
 
+def yardstick_name(base: str, horizon: int | None, full: int | None) -> str:
+    """The yardstick `base` scored over a model's `horizon` steps: `base` itself when that is the whole chunk of
+    `full` steps (or either is unknown), else `<base>_h<horizon>` (the evaluate stage writes both)."""
+    return base if horizon is None or full is None or horizon >= full else f"{base}_h{horizon}"
+
+
 def yardstick_description(name: str) -> str:
     """YARDSTICKS[name]; `mean_chunk_h4` is the mean chunk scored on the first 4 steps (a 4-step model's)."""
     base, _, steps = name.rpartition("_h")
@@ -420,15 +426,20 @@ def significance_sentences(data: ReportData, confidence: float = 0.95) -> list[s
                 f"McNemar test): significant at {level}: {'; '.join(significant) or 'none'}. "
                 f"Not significant: {'; '.join(not_significant) or 'none'}."
             )
-    mean = _mean_chunk_mse(data, None)
+    full_doc = data.yardsticks.get("mean_chunk") or {}
+    mean = _unseen_mse(full_doc)
     if mean is not None:
         below, above = [], []
         for r in data.methods:
             horizon = r.evaluation.get("action_horizon")
-            own = _mean_chunk_mse(data, horizon) or mean
+            name = yardstick_name("mean_chunk", horizon, full_doc.get("action_horizon"))
+            own = _unseen_mse(data.yardsticks.get(name) or {})
+            own = mean if own is None else own
             mse = r.evaluation["offline"]["unseen"].get("action_mse")
-            shown = f"{r.method} {mse:.3g}" + (f" (against {own:.3g} over its {horizon} steps)" if own != mean else "")
-            (below if mse is not None and mse < own else above).append(shown if mse is not None else r.method)
+            shown = r.method if mse is None else f"{r.method} {mse:.3g}"
+            if mse is not None and name != "mean_chunk":
+                shown += f" (against {own:.3g} over its {horizon} steps)"
+            (below if mse is not None and mse < own else above).append(shown)
         out.append(
             f"Offline on the held-out embodiments, action_mse against the mean-chunk predictor's "
             f"{mean:.3g}: below it {', '.join(below) or 'none'}; not below it "
@@ -437,15 +448,8 @@ def significance_sentences(data: ReportData, confidence: float = 0.95) -> list[s
     return out or ["Nothing was evaluated in closed loop or offline."]
 
 
-def _mean_chunk_mse(data: ReportData, horizon: int | None) -> float | None:
-    """The mean-chunk predictor's held-out action_mse over `horizon` steps (None: the shards' whole chunk)."""
-    docs = [d for name, d in data.yardsticks.items() if name.startswith("mean_chunk")]
-    full = max((d.get("action_horizon") or 0 for d in docs), default=0)
-    for doc in docs:
-        h = doc.get("action_horizon")
-        if horizon is None and h in (None, full) or horizon is not None and h == horizon:
-            return (doc.get("offline", {}).get("unseen") or {}).get("action_mse")
-    return None
+def _unseen_mse(doc: dict[str, Any]) -> float | None:
+    return ((doc.get("offline") or {}).get("unseen") or {}).get("action_mse")
 
 
 # -- the report -----------------------------------------------------------------------------------------
