@@ -466,20 +466,25 @@ profiles:
     description: >-
       the comparison at a size meant to separate the methods (docs/results.md): all five variants, every
       held-out arm, lift and stack, 100 pooled held-out trials per method, fine-tuning curves (2, 4, 8
-      demonstrations) for lap and pi0, and the CPU model-size family; `make run PROFILE=study`
+      demonstrations) for lap and pi0; `make run PROFILE=study` (its metric files land in results/study/)
     set:
       sim.held_out_embodiments: [ur5e, kinova3, custom_panda, jaco, xarm7]
       sim.tasks: [lift, stack]
       shards.vqa_fraction: 0.3                   # the motion-prediction VQA rows lap_cotrain reads (others skip them)
       pretrain.methods: [lap, pi05_fast, pi0, vla0, lap_cotrain]
-      pretrain.scaling_presets: [scale-s, scale-m, scale-l]
       evaluate.methods: [lap, pi05_fast, pi0, vla0, lap_cotrain]
-      evaluate.scaling_presets: [scale-s, scale-m, scale-l]
       evaluate.closed_loop.unseen_embodiments: [ur5e, kinova3, custom_panda, jaco, xarm7]
       evaluate.closed_loop.tasks: [lift, stack]
       evaluate.closed_loop.trials.num_trials: 10   # 5 held-out arms x 2 tasks x 10 = 100 pooled trials per method
       finetune.methods: [lap, pi0]
       finetune.num_episodes: [2, 4, 8]
+  scaling-cpu:
+    description: >-
+      the CPU model-size family (scale-s, scale-m, scale-l: token and flow validation loss against size) on the
+      default's data; `make run PROFILE=scaling-cpu`
+    set:
+      pretrain.scaling_presets: [scale-s, scale-m, scale-l]
+      evaluate.scaling_presets: [scale-s, scale-m, scale-l]
   full-oxe:
     description: >-
       the paper's LAP-3B pre-training on the OXE + DROID + MolmoAct mixture on a GPU cluster; also set
