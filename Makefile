@@ -67,9 +67,11 @@ ray-up: install
 ray-down: install
 	$(VENV)/bin/lap ray stop
 
+## lint: ruff, and the import contracts of pyproject.toml (the layers of docs/architecture.md)
 lint: install
 	$(VENV)/bin/ruff check lap pipelines tests benchmarks
 	$(VENV)/bin/ruff format --check lap pipelines tests benchmarks
+	$(VENV)/bin/lint-imports
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,4 +1,4 @@
-# One section per pipeline stage; validated by lap/config.py (`lap config check`).
+# One section per pipeline stage; validated by lap/config.py and the section modules it gathers (`lap config check`).
 
 language_action:
   translation_step_cm: 1.0      # integer centimetres, as the reference

@@ -3,7 +3,7 @@
 Builds a small set of shards at 224x224 from simulator-like sources, then measures in the same run,
 alternating the two so that a shared machine's load falls on both alike:
 
-- raw decode: N processes decoding the shards' own JPEGs at once (PIL, lap.data.samples.decode_jpeg),
+- raw decode: N processes decoding the shards' own JPEGs at once (PIL, lap.data.rows.decode_jpeg),
   their images/s summed: the most N cores can decode;
 - the loader (decode + tokenize + collate, lap.data.loader.ShardLoader) with N DataLoader workers
   (0 = in the training process, compared with one decoding process), in steady state (the first
@@ -34,11 +34,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from lap.config import DataConfig, LanguageActionConfig, LoaderConfig, ShardsConfig, SourceConfig, StatsConfig  # noqa: E402
-from lap.data.loader import Collator, ShardLoader, target_format_for  # noqa: E402
-from lap.data.samples import decode_jpeg  # noqa: E402
-from lap.data.shards import build_shards, load_manifest  # noqa: E402
-from lap.data.stats import run_stats  # noqa: E402
-from lap.data.synthetic_sources import write_sim_like_dataset  # noqa: E402
+from lap.data.collate import Collator, target_format_for  # noqa: E402
+from lap.data.loader import ShardLoader  # noqa: E402
+from lap.data.rows import decode_jpeg  # noqa: E402
+from lap.data.shards.build import build_shards, load_manifest  # noqa: E402
+from lap.data.shards.stats import run_stats  # noqa: E402
+from lap.data.writers.synthetic import write_sim_like_dataset  # noqa: E402
 from lap.model.tokenizer import load_tokenizer, train_tokenizer  # noqa: E402
 
 TARGET = 0.6

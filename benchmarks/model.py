@@ -23,7 +23,7 @@ from collections.abc import Callable
 import torch
 
 from lap.model import build_model
-from lap.model.presets import derive, get_preset
+from lap.model.config import derive, get_preset
 from lap.model.synthetic import synthetic_batch
 
 log = logging.getLogger("benchmarks.model")

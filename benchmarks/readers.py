@@ -22,9 +22,11 @@ import av
 import numpy as np
 from PIL import Image
 
-from lap.data import rlds, rlds_writer
-from lap.data.lerobot import FeatureSpec, LeRobotDataset, LeRobotWriter
-from lap.data.tfexample import iter_records
+from lap.data.readers import rlds
+from lap.data.readers.lerobot import FeatureSpec, LeRobotDataset
+from lap.data.readers.tfexample import iter_records
+from lap.data.writers import rlds as rlds_writer
+from lap.data.writers.lerobot import LeRobotWriter
 
 
 def frames(rng: np.random.Generator, num_steps: int, size: int) -> np.ndarray:

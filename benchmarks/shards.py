@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from lap.config import DataConfig, ShardsConfig, SourceConfig, StatsConfig  # noqa: E402
-from lap.data.synthetic_sources import write_sim_like_dataset  # noqa: E402
+from lap.data.writers.synthetic import write_sim_like_dataset  # noqa: E402
 
 ARMS = {"a": ("panda", "sawyer"), "b": ("iiwa",), "c": ("jaco",)}
 TARGET_GROWTH = 0.30
@@ -42,7 +42,7 @@ TARGET_BOUND = 0.7
 
 NAIVE = """
 import sys, numpy as np, pyarrow as pa, pyarrow.parquet as pq
-from lap.data.shards import load_manifest
+from lap.data.shard_files import load_manifest
 shards = sys.argv[1]
 files = [shards + "/" + r["path"] for r in load_manifest(shards)["splits"]["train"]["files"]]
 table = pa.concat_tables([pq.read_table(f) for f in files])
@@ -135,9 +135,9 @@ def image_bound(params_path: str, rows: int, image_size: int, quality: int) -> d
     """Seconds of the builder's image work for these inputs on one core: every episode read with its images
     decoded (the reader), then one resize-with-pad + JPEG encode per row and camera (from the frames' mean)."""
     from lap.config import load_params
-    from lap.data.blocks import list_mixture_blocks, read_block, skip_policy
-    from lap.data.samples import resize_and_encode
-    from lap.data.sources import SkipCounter
+    from lap.data.readers.sources import SkipCounter
+    from lap.data.rows import resize_and_encode
+    from lap.data.shards.blocks import list_mixture_blocks, read_block, skip_policy
 
     data = load_params(params_path).data
     sources = {s.name: s for s in data.sources}

@@ -51,9 +51,9 @@ log = logging.getLogger("benchmarks.train")
 
 def build_shards(root: Path) -> Path:
     """Sim-like datasets of three arms (one held out) -> statistics -> shards, in `root`."""
-    from lap.data.shards import build_shards as build
-    from lap.data.stats import run_stats
-    from lap.data.synthetic_sources import write_sim_like_dataset
+    from lap.data.shards.build import build_shards as build
+    from lap.data.shards.stats import run_stats
+    from lap.data.writers.synthetic import write_sim_like_dataset
 
     for i, (arm, held) in enumerate((("panda", False), ("sawyer", False), ("ur5e", True))):
         write_sim_like_dataset(root / "src" / f"{arm}__lift", embodiment=arm, num_episodes=8, held_out=held, seed=i)

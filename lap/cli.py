@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -102,7 +102,7 @@ def _ops_section(params_file: Path, name: str) -> config_mod.Section:
 @click.option("--port", type=int, default=None, help="Port (default: tracking.server_port, 5000).")
 def mlflow_server_cmd(params_file: Path, host: str | None, port: int | None) -> None:
     """Run the MLflow tracking server and UI on the local SQLite store, in the foreground."""
-    from lap.ops import mlflow_server
+    from lap.services import mlflow_server
 
     sys.exit(mlflow_server.serve(_ops_section(params_file, "tracking"), host=host, port=port))
 
@@ -117,7 +117,7 @@ def ray_group() -> None:
 @click.option("--num-cpus", type=int, default=None, help="CPUs the head offers (default: ray.num_cpus, all).")
 def ray_start_cmd(params_file: Path, num_cpus: int | None) -> None:
     """Start a local head with the dashboard on ray.host (127.0.0.1) and print the client settings."""
-    from lap.ops import ray_cluster
+    from lap.services import ray_cluster
 
     cfg = _ops_section(params_file, "ray")
     if num_cpus is not None:
@@ -136,7 +136,7 @@ def ray_start_cmd(params_file: Path, num_cpus: int | None) -> None:
 @click.option("--all", "stop_all", is_flag=True, help="Run `ray stop`: every Ray process on this machine.")
 def ray_stop_cmd(params_file: Path, stop_all: bool) -> None:
     """Stop the head `lap ray start` started (only its own processes)."""
-    from lap.ops import ray_cluster
+    from lap.services import ray_cluster
 
     cfg = _ops_section(params_file, "ray")
     if stop_all:
@@ -149,7 +149,7 @@ def ray_stop_cmd(params_file: Path, stop_all: bool) -> None:
 @_PARAMS_OPTION
 def ray_status_cmd(params_file: Path) -> None:
     """Show the recorded head and `ray status` (nodes, resources, usage)."""
-    from lap.ops import ray_cluster
+    from lap.services import ray_cluster
 
     cfg = _ops_section(params_file, "ray")
     head = ray_cluster.read_head(cfg)
@@ -418,12 +418,12 @@ def inspect_cmd(
     """Print DATASET_DIR's schema, episodes, fps, instructions and first language-actions (RLDS or LeRobot);
     with --verify, decode every frame and list each episode that does not read (exit 2 if any); with --suggest,
     a proposed standardization entry instead (docs/your-data.md)."""
-    from lap.data.inspect import inspect_source
+    from lap.data.readers.inspect import inspect_source
 
     failed = False
     try:
         if suggest:
-            from lap.data.suggest import render, suggest_entry
+            from lap.data.readers.suggest import render, suggest_entry
 
             click.echo(render(suggest_entry(dataset_dir, name=name, model=model_file), dataset_dir), nl=False)
             return
@@ -434,7 +434,7 @@ def inspect_cmd(
         ):  # fmt: skip
             click.echo(line)
         if export_file is not None:
-            from lap.data.inspect import export_episode
+            from lap.data.readers.inspect import export_episode
             from lap.data.table import get_entry
 
             if entry is None:
@@ -446,7 +446,7 @@ def inspect_cmd(
         click.echo(str(exc), err=True)
         failed = True
     if verify:
-        from lap.data.verify import verify_source
+        from lap.data.readers.verify import verify_source
 
         try:
             report = verify_source(dataset_dir)
@@ -462,15 +462,12 @@ def inspect_cmd(
 @main.command("fetch")
 @click.option("--params", "params_file", default="params.yaml", type=click.Path(dir_okay=False, path_type=Path))
 def fetch_cmd(params_file: Path) -> None:
-    """Mirror the sources of params.yaml `fetch:` into the data directory (what the DVC `fetch` stage runs)."""
-    from lap.data.fetch import FetchError, run_fetch, summarize
+    """Mirror the sources of params.yaml `fetch:` into the data directory (the DVC `fetch` stage's run)."""
+    from lap.data.fetch import summarize
+    from pipelines import fetch as stage
 
-    try:
-        cfg = config_mod.load_section("fetch", params_file)
-        click.echo(summarize(run_fetch(cfg), cfg.manifest))
-    except (config_mod.ConfigError, FetchError) as exc:
-        click.echo(str(exc), err=True)
-        sys.exit(2)
+    params = _data_sections(params_file, "fetch", None)
+    click.echo(summarize(_stage_run(stage.run, params), params.fetch.manifest))
 
 
 # -- stats and shards: normalization statistics, language-action shards ------------------------------------
@@ -489,20 +486,25 @@ def _data_sections(params_file: Path, stage: str, executor: str | None) -> confi
         sys.exit(2)
 
 
+def _stage_run(run: Any, params: config_mod.Params, **kwargs: Any) -> Any:
+    """A stage's `run(params)` (pipelines/<stage>.py); bad input (a ValueError naming what) exits 2."""
+    try:
+        return run(params, **kwargs)
+    except ValueError as exc:
+        click.echo(str(exc), err=True)
+        sys.exit(2)
+
+
 @main.command("stats")
 @_PARAMS_OPTION
 @_EXECUTOR_OPTION
 def stats_cmd(params_file: Path, executor: str | None) -> None:
-    """Per-dataset and global normalization statistics (the DVC `stats` stage: python -m pipelines.stats)."""
-    from lap.data.stats import run_stats, summary_lines
+    """Per-dataset and global normalization statistics (the DVC `stats` stage's run: python -m pipelines.stats)."""
+    from lap.data.shards.stats import summary_lines
+    from pipelines import stats as stage
 
-    params = _data_sections(params_file, "stats", executor)
-    try:
-        manifest = run_stats(params.data, params.stats, convention=params.language_action.convention)
-        click.echo("\n".join(summary_lines(manifest)))
-    except ValueError as exc:
-        click.echo(str(exc), err=True)
-        sys.exit(2)
+    manifest = _stage_run(stage.run, _data_sections(params_file, "stats", executor))
+    click.echo("\n".join(summary_lines(manifest)))
 
 
 @main.group("shards")
@@ -514,22 +516,11 @@ def shards_group() -> None:
 @_PARAMS_OPTION
 @_EXECUTOR_OPTION
 def shards_build_cmd(params_file: Path, executor: str | None) -> None:
-    """Build the shards (the DVC `shards` stage: python -m pipelines.shards); resumes after an interruption."""
-    from lap.data.shard_report import summary
-    from lap.data.shard_tokenizers import bpe_trainer
-    from lap.data.shards import build_shards
+    """Build the shards (the DVC `shards` stage's run: python -m pipelines.shards); resumes after an interruption."""
+    from lap.data.shards.report import summary
+    from pipelines import shards as stage
 
-    params = _data_sections(params_file, "shards", executor)
-    try:
-        manifest = build_shards(
-            params.data,
-            params.shards,
-            params.language_action,
-            text_tokenizer_trainer=bpe_trainer(params.shards),
-        )
-    except ValueError as exc:
-        click.echo(str(exc), err=True)
-        sys.exit(2)
+    manifest = _stage_run(stage.run, _data_sections(params_file, "shards", executor))
     click.echo("\n".join(summary(manifest)))
 
 
@@ -541,7 +532,7 @@ def shards_build_cmd(params_file: Path, executor: str | None) -> None:
               help="Contact sheet path (default: SHARDS_DIR/contact_sheet.png).")  # fmt: skip
 def shards_inspect_cmd(shards_dir: Path, split: str, num_samples: int, png: Path | None) -> None:
     """Print the manifest summary and a few decoded samples of SHARDS_DIR; save their images as a contact sheet."""
-    from lap.data.shard_report import inspect_shards
+    from lap.data.shards.report import inspect_shards
 
     try:
         click.echo(inspect_shards(shards_dir, split=split, num_samples=num_samples, png=png))
@@ -575,9 +566,10 @@ def _serve_section(params_file: Path, overrides: tuple[str, ...]) -> config_mod.
 
 
 def _params_language_action(params_file: Path) -> config_mod.LanguageActionConfig | None:
-    """The params file's language_action section (None without a file): checked against a checkpoint's."""
+    """The language_action section of a params file given with --params, checked against the checkpoint's (None
+    without one: the checkpoint's settings are served, whatever a params.yaml in this directory says)."""
     explicit = click.get_current_context().get_parameter_source("params_file") != click.core.ParameterSource.DEFAULT
-    if not (explicit or params_file.is_file()):
+    if not explicit:
         return None
     try:
         return config_mod.load_params(params_file).language_action
@@ -716,10 +708,16 @@ def sim_group() -> None:
 @_PARAMS_OPTION
 @click.option("--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE", help="Override a value (YAML).")
 def sim_record_cmd(params_file: Path, overrides: tuple[str, ...]) -> None:
-    """Record the demonstration datasets of params.yaml `sim:` (what the DVC `sim` stage runs)."""
+    """Record the demonstration datasets of params.yaml `sim:` (the DVC `sim` stage's run)."""
     from pipelines import sim as stage
 
-    sys.exit(stage.main(["--params", str(params_file), *(a for o in overrides for a in ("--set", o))]))
+    try:
+        params = config_mod.apply_overrides(config_mod.load_params(params_file), list(overrides))
+    except config_mod.ConfigError as exc:
+        click.echo(str(exc), err=True)
+        sys.exit(2)
+    manifest = _stage_run(stage.run, params)
+    click.echo(f"sim: {manifest['episodes']} episodes, {manifest['steps']} steps in {manifest['out_dir']}")
 
 
 @sim_group.command("demo")
@@ -829,10 +827,11 @@ def sim_eval_cmd(
 @_PARAMS_OPTION
 def eval_cmd(params_file: Path) -> None:
     """Evaluate every method of params `evaluate:` offline and in closed loop, with the analyses, into MLflow
-    (what the DVC `evaluate` stage runs)."""
+    (the DVC `evaluate` stage's run)."""
     from pipelines import evaluate as stage
 
-    sys.exit(stage.main(["--params", str(params_file)]))
+    manifest = _stage_run(stage.run, _data_sections(params_file, "evaluate", None))
+    click.echo(f"evaluate: MLflow parent run {manifest['parent_run_id']}; {manifest['metrics']}")
 
 
 @main.command("report")
@@ -846,8 +845,9 @@ def report_cmd(params_file: Path, run_id: str | None, latest: bool, out_dir: str
 
     if run_id and latest:
         raise click.UsageError("give at most one of --run-id and --latest")
-    args = ["--params", str(params_file), *(["--run-id", run_id] if run_id else []), *(["--latest"] if latest else [])]
-    sys.exit(stage.main(args + (["--out-dir", out_dir] if out_dir else [])))
+    params = _data_sections(params_file, "report", None)
+    manifest = _stage_run(stage.run, params, run_id=run_id, latest=latest, out_dir=out_dir)
+    click.echo(f"report: {manifest['html']} (MLflow run {manifest['report_run_id']})")
 
 
 # -- train: pre-training, fine-tuning and sweeps (the pipelines' own command lines) -------------------------

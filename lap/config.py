@@ -1,4 +1,10 @@
-"""Validated configuration: one frozen pydantic model per params.yaml section.
+"""Validated configuration: one frozen pydantic model per params.yaml section, gathered into `Params`.
+
+The sections of the lower packages live beside what they configure and are re-exported here: language_action
+(lap/language_action/config.py), fetch, data, stats, shards and loader (lap/data/config.py), sim
+(lap/sim/config.py), model and its presets (lap/model/config.py); their base is lap/sections.py. Those packages
+never import this module. The sections here belong to the layers above them (training, evaluation, serving,
+tracking, retraining, profiles).
 
 Every section forbids unknown keys, so a typo in params.yaml is an error that names the key path
 (`language_action.rotation_step_deg: must be > 0, got -5`) rather than a silently ignored value.
@@ -12,97 +18,30 @@ from typing import Any, Literal
 
 import yaml
 from pydantic import (
-    BaseModel,
-    ConfigDict,
     Field,
     ValidationError,
     field_validator,
-    model_serializer,
     model_validator,
 )
 
-from lap.data.entry import DatasetEntry
-from lap.data.table import TABLE, get_entry
-
-
-class Section(BaseModel):
-    """Base for every config section: frozen, keyword-only, unknown keys rejected."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
-
-
-class ConfigError(ValueError):
-    """params.yaml (or an override) does not validate; the message names every bad key path."""
-
-
-class FieldError(ValueError):
-    """A cross-field check that knows which field is wrong: its error reads `<section>.<field>: <message>`
-    rather than naming only the section (pydantic places a model validator's error at the model)."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(message)
-        self.field = field  # dotted path relative to the model that raised
-
-
-# --------------------------------------------------------------------------------------------------
-# language_action: the text format, windows, idle filter, prompt and state tokens
-# --------------------------------------------------------------------------------------------------
-
-
-class LanguageActionConfig(Section):
-    translation_step_cm: float = Field(1.0, gt=0)
-    """Translation is printed in multiples of this many centimetres (reference: integer cm)."""
-    rotation_step_deg: float = Field(10.0, gt=0)
-    """Rotation is rounded to the nearest multiple of this (reference: 10; the paper's text: 1)."""
-    clause_order: tuple[Literal["x", "y", "z", "roll", "pitch", "yaw"], ...] = ("x", "z", "y", "roll", "pitch", "yaw")
-    """Order in which motion clauses are written; the gripper clause always comes last."""
-    separator: str = ", "
-    """Between clauses."""
-    gripper_threshold: float = Field(0.5, ge=0, le=1)
-    """Gripper values at or above this are written `open gripper`."""
-    window_seconds: float | None = Field(1.0, gt=0)
-    """Window of the language-action, in seconds at the dataset's own fps (reference: 1 s)."""
-    window_steps: int | None = Field(None, gt=0)
-    """Alternative to window_seconds: a fixed number of steps whatever the fps."""
-    idle_translation_cm: float = Field(1.0, ge=0)
-    """A sample is idle when its translation is below this (L2, cm) ..."""
-    idle_rotation_deg: float = Field(10.0, ge=0)
-    """... and its rotation below this (L2, degrees). Idle samples are masked from the CE loss."""
-    state_bins: int = Field(256, ge=2)
-    """Number of bins over [-1, 1] for the state tokens in the prompt."""
-    prompt_state: bool = True
-    """State tokens in the robot-sample prompt (reference: yes). false: "Task: ...; Answer: " at training (the
-    loader drops them from the rows' prompts), evaluation and serving, so the policy must find the object in
-    the images rather than follow its own arm (docs/results.md measures both). VQA prompts keep theirs."""
-    default_alignment: Literal["flip_x", "identity"] = "flip_x"
-    """End-effector alignment A when an embodiment declares none (flip_x = 180 degrees about x)."""
-    convention: Literal["exact", "reference"] = "exact"
-    """exact: the motions the texts and chunks name (docs/language_actions.md); reference: what lihzha/lap computes
-    (its rotation formulas, per-dataset flips, end-of-episode gripper, measured-pose chunks, LIBERO's own deltas,
-    DROID's keep ranges after windowing), so its released checkpoints read and write the same words. Recorded in
-    shards, statistics and checkpoints; a checkpoint's convention wins over params.yaml's at serving, evaluation
-    and fine-tuning, which refuse a disagreeing params file."""
-
-    @model_validator(mode="after")
-    def _one_window(self) -> LanguageActionConfig:
-        if (self.window_seconds is None) == (self.window_steps is None):
-            raise FieldError("window_seconds", "set exactly one of window_seconds and window_steps")
-        return self
-
-    @field_validator("clause_order")
-    @classmethod
-    def _all_axes_once(cls, order: tuple[str, ...]) -> tuple[str, ...]:
-        if sorted(order) != sorted(("x", "y", "z", "roll", "pitch", "yaw")):
-            raise ValueError("must name each of x, y, z, roll, pitch, yaw exactly once")
-        return order
-
-    @field_validator("separator")
-    @classmethod
-    def _parsable_separator(cls, sep: str) -> str:
-        if not sep.strip() or "\x00" in sep:
-            raise ValueError("must contain a non-space character (clauses contain spaces) and no NUL")
-        return sep
-
+from lap.data.config import (  # noqa: F401 (re-exported: params sections of lap.data)
+    DataConfig,
+    FetchConfig,
+    FetchSource,
+    LoaderConfig,
+    ShardsConfig,
+    SourceConfig,
+    StatsConfig,
+)
+from lap.language_action.config import LanguageActionConfig
+from lap.model.config import DecoderConfig, ModelConfig, ModelVariant, VisionConfig  # noqa: F401 (re-exported)
+from lap.sections import ConfigError, FieldError, Section, deep_merge  # noqa: F401 (re-exported)
+from lap.sim.config import (  # noqa: F401 (re-exported)
+    ClosedLoopConfig,
+    DemoNoiseConfig,
+    SimConfig,
+    check_arms_and_tasks,
+)
 
 # --------------------------------------------------------------------------------------------------
 # tracking: MLflow tracking store, experiment naming, model registry and the local server
@@ -167,604 +106,6 @@ class RayConfig(Section):
     def jobs_address(self) -> str:
         """Where `ray job submit` and JobSubmissionClient connect."""
         return self.address or f"http://{self.dashboard_host}:{self.dashboard_port}"
-
-
-# --------------------------------------------------------------------------------------------------
-# model: the VLA architecture (a preset plus overrides), its variant, losses and attention backend
-# --------------------------------------------------------------------------------------------------
-
-
-class DecoderConfig(Section):
-    """One Gemma decoder stack: the VLM's language model or the action expert."""
-
-    width: int = Field(gt=0)
-    """Residual width D."""
-    depth: int = Field(gt=0)
-    """Number of layers (the expert's must equal the VLM's: they share one attention per layer)."""
-    mlp_dim: int = Field(gt=0)
-    """Hidden width of the gated MLP."""
-    num_heads: int = Field(gt=0)
-    """Query heads."""
-    num_kv_heads: int = Field(gt=0)
-    """Key/value heads (grouped-query attention); must divide num_heads."""
-    head_dim: int = Field(gt=0)
-    """Width of one attention head."""
-    query_scale: float | None = Field(None, gt=0)
-    """Queries are scaled by query_scale ** -0.5 (Gemma3's query_pre_attn_scalar). None: head_dim."""
-    sliding_window: int | None = Field(None, gt=0)
-    """In local layers a query drops keys this many positions or more behind it. None: local layers are global."""
-
-    @model_validator(mode="after")
-    def _heads_group(self) -> DecoderConfig:
-        if self.num_heads % self.num_kv_heads:
-            raise FieldError(
-                "num_kv_heads", f"num_kv_heads ({self.num_kv_heads}) must divide num_heads ({self.num_heads})"
-            )
-        return self
-
-
-class VisionConfig(Section):
-    """The SigLIP vision tower and how its patch grid becomes image tokens."""
-
-    image_size: int = Field(gt=0)
-    """Square input size in pixels; the data side resizes every camera view to it."""
-    patch_size: int = Field(gt=0)
-    """Patch side in pixels; image_size must be a multiple."""
-    width: int = Field(gt=0)
-    """Residual width of the tower."""
-    depth: int = Field(gt=0)
-    """Number of encoder layers."""
-    mlp_dim: int = Field(gt=0)
-    """Hidden width of the encoder MLP."""
-    num_heads: int = Field(gt=0)
-    """Attention heads; must divide width."""
-    pool: int = Field(1, gt=0)
-    """Average-pool the patch grid by this factor before projecting (Gemma3: 4, so 896 px gives 256 tokens)."""
-    keypoints: bool = False
-    """Add the view's spatial-softmax keypoints (each tower channel's expected x, y over the patch grid),
-    projected to the VLM width, to every image token of the view. The CPU presets: a tower trained from
-    scratch otherwise tells the action expert what it sees, not where (docs/model.md). SigLIP and the
-    released checkpoints have no such layer."""
-    keypoint_temperature: float = Field(10.0, gt=0)
-    """Initial value of the learned softmax temperature of the keypoints (1 leaves them near the centre)."""
-
-    @model_validator(mode="after")
-    def _grid(self) -> VisionConfig:
-        if self.image_size % self.patch_size:
-            raise FieldError(
-                "image_size", f"image_size ({self.image_size}) must be a multiple of patch_size ({self.patch_size})"
-            )
-        if (self.image_size // self.patch_size) % self.pool:
-            raise FieldError("pool", f"the {self.image_size // self.patch_size}-patch grid must be a multiple of pool")
-        if self.width % self.num_heads:
-            raise FieldError("num_heads", f"num_heads ({self.num_heads}) must divide width ({self.width})")
-        return self
-
-    @property
-    def num_tokens(self) -> int:
-        """Image tokens per camera view."""
-        return (self.image_size // self.patch_size // self.pool) ** 2
-
-
-ModelVariant = Literal["lap", "pi05_fast", "pi0", "vla0", "lap_cotrain"]
-
-
-class ModelConfig(Section):
-    """The model. Written as a preset name plus the keys that differ from it (`lap model info PRESET`).
-
-    `preset: tiny` alone gives the whole tiny architecture; every other key given overrides the
-    preset's value (nested keys too: `vlm: {depth: 4}`). Dumps are written back the same way, as the
-    preset plus the keys that differ, so an override such as `--set model.preset=small` stays
-    meaningful. With `preset` unset every architecture key is required.
-    """
-
-    preset: str | None = None
-    """Architecture preset this configuration starts from (lap/model/presets.py)."""
-    variant: ModelVariant = "lap"
-    """lap: language-action CE + expert + KI; pi05_fast: FAST-token CE + expert + KI; pi0: expert only;
-    vla0: VLM only, digit targets decoded autoregressively; lap_cotrain: lap plus VQA samples."""
-    family: Literal["gemma", "gemma3"]
-    """Block design: gemma (PaliGemma) or gemma3 (QK-norm, post-norms, local/global layers)."""
-    vocab_size: int = Field(gt=0)
-    """Embedded token ids, including the reserved top ids (FAST tokens); equals the tokenizer's vocab_size."""
-    vlm: DecoderConfig
-    """The VLM's language model (expert 0, loadable from PaliGemma / Gemma3 checkpoints)."""
-    expert: DecoderConfig
-    """The flow-matching action expert (expert 1); unused by vla0."""
-    vision: VisionConfig
-    """The vision tower."""
-    num_views: int = Field(2, gt=0)
-    """Camera views per sample (primary + wrist)."""
-    action_horizon: int = Field(16, gt=0)
-    """Actions per chunk A (reference: 16; 10 for LIBERO and VLA-0)."""
-    action_dim: int = Field(7, gt=0)
-    """Dimensions of one action."""
-    max_token_len: int = Field(180, gt=0)
-    """Text tokens L the loader pads to (reference: 180 lap, 390 vla0, 800 Gemma3)."""
-    global_every: int = Field(1, gt=0)
-    """Every Nth layer is global and the others local (Gemma3: 6; 1: all layers global)."""
-    rope_base: float = Field(10_000.0, gt=0)
-    """RoPE base of the global layers (Gemma3: 1e6)."""
-    rope_local_base: float = Field(10_000.0, gt=0)
-    """RoPE base of the local layers."""
-    rope_scale: float = Field(1.0, gt=0)
-    """Linear RoPE position scaling of the global layers (Gemma3 4B-27B: 8)."""
-    knowledge_insulation: bool | None = None
-    """Stop-gradient on the VLM keys/values that expert queries read. None: the variant's default (on for lap,
-    pi05_fast and lap_cotrain, off for pi0; vla0 has no expert)."""
-    language_loss_weight: float = Field(0.8, ge=0)
-    """lambda in loss = flow + lambda * CE (paper: 0.8 pre-training, 0.4 fine-tuning; reference code: 1.0)."""
-    time_beta: tuple[float, float] = (1.5, 1.0)
-    """Flow-matching training times t ~ Beta(a, b), mass near t = 1 (noise)."""
-    time_min: float = Field(0.001, ge=0, lt=1)
-    """Training times are scaled into (time_min, 1]."""
-    attention: Literal["sdpa", "flex"] = "sdpa"
-    """sdpa: scaled_dot_product_attention with boolean masks (any device); flex: FlexAttention block masks (GPU)."""
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    """Matmul dtype (bfloat16 runs under autocast; norms, softmax statistics and losses stay float32)."""
-    compile: bool = False
-    """torch.compile each joint layer and the vision tower (GPU)."""
-    init_std: float | None = Field(None, gt=0)
-    """Std of the normal initialisation of linear, conv and embedding weights when training from scratch.
-    None: fan_in ** -0.5 per layer (about Gemma's 0.02 at 2048 wide; 0.02 leaves a 64-wide model's
-    attention uniform for hundreds of steps, docs/model.md)."""
-
-    @model_validator(mode="before")
-    @classmethod
-    def _start_from_preset(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("preset") is not None:
-            from lap.model import presets  # lazy: the preset definitions import this module
-
-            try:
-                base = presets.preset_dump(data["preset"])
-            except ValueError as exc:
-                raise FieldError("preset", str(exc)) from None
-            return _deep_merge(base, data)
-        return data
-
-    @model_serializer(mode="wrap")
-    def _relative_to_preset(self, handler: Any, info: Any) -> dict[str, Any]:
-        full = handler(self)
-        if self.preset is None or not isinstance(full, dict):
-            return full
-        from lap.model import presets
-
-        return {"preset": self.preset, **_deep_diff(full, presets.preset_dump(self.preset, mode=info.mode))}
-
-    @model_validator(mode="after")
-    def _consistent(self) -> ModelConfig:
-        vlm, exp = self.vlm, self.expert
-        if self.variant != "vla0":
-            if exp.depth != vlm.depth:
-                raise FieldError("expert.depth", f"expert.depth ({exp.depth}) must equal vlm.depth ({vlm.depth})")
-            shared = ("num_heads", "num_kv_heads", "head_dim")
-            if any(getattr(exp, k) != getattr(vlm, k) for k in shared):
-                raise FieldError("expert", f"expert and vlm must agree on {', '.join(shared)} to share one attention")
-        if self.variant == "pi0" and self.knowledge_insulation:
-            raise FieldError(
-                "knowledge_insulation", "variant pi0 has no CE, so knowledge insulation would leave the VLM untrained"
-            )
-        return self
-
-    @property
-    def has_expert(self) -> bool:
-        """The variant trains a flow-matching action expert."""
-        return self.variant != "vla0"
-
-    @property
-    def has_ce(self) -> bool:
-        """The variant supervises the VLM with cross-entropy on answer tokens."""
-        return self.variant != "pi0"
-
-    @property
-    def insulate(self) -> bool:
-        """Knowledge insulation is on (resolved from the variant when unset)."""
-        if not self.has_expert:
-            return False
-        return self.variant != "pi0" if self.knowledge_insulation is None else self.knowledge_insulation
-
-
-def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in update.items():
-        nested = isinstance(value, dict) and isinstance(base.get(key), dict)
-        merged[key] = _deep_merge(base[key], value) if nested else value
-    return merged
-
-
-def _deep_diff(full: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
-    diff = {}
-    for key, value in full.items():
-        nested = isinstance(value, dict) and isinstance(base.get(key), dict)
-        if nested:  # kept even when empty, so `--set model.vlm.depth=4` finds its section
-            diff[key] = _deep_diff(value, base[key])
-        elif key != "preset" and base.get(key) != value:
-            diff[key] = value
-    return diff
-
-
-def _default_model() -> ModelConfig:
-    return ModelConfig.model_validate({"preset": "tiny"})
-
-
-# --------------------------------------------------------------------------------------------------
-# fetch: mirror dataset sources (local, gs://, s3://, hf://) into the data directory
-# --------------------------------------------------------------------------------------------------
-
-
-class FetchSource(Section):
-    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-    """Directory under data_dir the source is mirrored into, and its key in the manifest."""
-    url: str = Field(min_length=1)
-    """Local path or fsspec URL: gs://bucket/path, s3://bucket/path, hf://datasets/<repo>/<path>, memory://..."""
-    entry: str | None = None
-    """Standardization table entry (lap/data/table.py) the mirrored data is read with; None: not standardized."""
-    include: tuple[str, ...] = ("*",)
-    """fnmatch patterns on paths relative to url ('*' also crosses '/'): e.g. one shard plus the two json files."""
-    storage_options: dict[str, Any] = {}
-    """Extra fsspec filesystem arguments, e.g. {token: anon} for a public GCS bucket."""
-
-
-class FetchConfig(Section):
-    data_dir: str = "data/raw"
-    """Each source is mirrored into data_dir/<name>."""
-    manifest: str = "outputs/fetch/manifest.json"
-    """Files, bytes, sha256 and episode counts per source; also the record a rerun resumes from."""
-    sources: tuple[FetchSource, ...] = ()
-    """What to mirror. Empty by default: the embedded default trains on the simulator's data."""
-    source_set: str | None = None
-    """Also mirror the named entry of `source_sets` (the full-oxe profile sets it to full-oxe)."""
-    source_sets: dict[str, tuple[FetchSource, ...]] = {}
-    """Named lists of sources, selectable with one scalar (`dvc exp run -S fetch.source_set=NAME`)."""
-    chunk_mb: float = Field(8.0, gt=0)
-    """Read/write block size of a transfer."""
-    retries: int = Field(3, ge=0)
-    """Attempts after a transient I/O error; each one resumes the partial file."""
-    rehash_existing: bool = True
-    """Re-hash local files that match the remote size; false trusts the sha256 in the previous manifest."""
-    verify_remote_checksums: bool = True
-    """Check each transfer against the checksum the remote reports (GCS md5/crc32c, S3 ETag, Hub sha256)."""
-    progress: bool = True
-    """Show a progress bar per source."""
-
-    @model_validator(mode="after")
-    def _unique_names(self) -> FetchConfig:
-        if self.source_set is not None and self.source_set not in self.source_sets:
-            raise FieldError(
-                "source_set",
-                f"source_set {self.source_set!r} is not one of the source_sets: {sorted(self.source_sets)}",
-            )
-        names = [s.name for s in self.all_sources]
-        if len(set(names)) != len(names):
-            raise FieldError("sources", f"source names must be unique, got {names}")
-        return self
-
-    @property
-    def all_sources(self) -> tuple[FetchSource, ...]:
-        """`sources` followed by the selected source set's."""
-        return self.sources + (self.source_sets[self.source_set] if self.source_set else ())
-
-
-# --------------------------------------------------------------------------------------------------
-# data / stats / shards / loader: sources and mixture, normalization statistics, shards, streaming loader
-# --------------------------------------------------------------------------------------------------
-
-
-class SourceConfig(Section):
-    """One dataset of a mixture."""
-
-    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-    """Dataset name: its mixture key, its stats file name and the `dataset` column of its shard rows."""
-    path: str = Field(min_length=1)
-    """Directory, or a glob of directories: an RLDS builder directory, a LeRobot dataset, or a directory of them."""
-    entry: str | DatasetEntry
-    """Standardization entry the episodes are read with: the name of a built-in entry (lap/data/entries.yaml) or
-    of one in `data.entries`, or an entry written out here (its name defaults to the source's)."""
-    weight: float = Field(1.0, ge=0)
-    """Mixture weight before balancing; 0 keeps the source out of training (its held-out episodes still go to eval)."""
-    split: str = "train"
-    """Split of the source that is read (RLDS dataset_info.json or LeRobot info.json)."""
-    keep_ranges: str | None = None
-    """Keep-ranges JSON ({key: [[start, stop], ...]}) of the steps to keep (DROID's filter); None: every step."""
-
-    @model_validator(mode="before")
-    @classmethod
-    def _inline_entry_name(cls, values: Any) -> Any:
-        if isinstance(values, dict) and isinstance(values.get("entry"), dict) and "name" not in values["entry"]:
-            return {**values, "entry": {**values["entry"], "name": values.get("name")}}
-        return values
-
-
-def _sim_mixture() -> dict[str, tuple[SourceConfig, ...]]:
-    return {"sim": (SourceConfig(name="sim", path="data/sim", entry="sim"),)}
-
-
-class DataConfig(Section):
-    """What the stats and shards stages read, and how episodes are split; shared by both stages."""
-
-    mixture: str = "sim"
-    """Which entry of `mixtures` is used."""
-    mixtures: dict[str, tuple[SourceConfig, ...]] = Field(default_factory=_sim_mixture)
-    """Named mixtures: lists of sources with weights (sim: the simulator's arms; full-oxe: the paper's table)."""
-    entries: dict[str, DatasetEntry] = {}
-    """Your own standardization entries by name (schema: lap/data/entry.py, guide: docs/your-data.md), besides the
-    built-in ones; `lap inspect DIR --suggest` proposes one. A name may not shadow a built-in entry."""
-    balance_weights: bool = True
-    """Multiply each weight by the source's training steps before normalizing (reference: true)."""
-    action_horizon: int = Field(16, gt=0)
-    """Steps H of the flow-matching action chunk (reference: 16); the stats are taken over these chunks."""
-    held_out_embodiments: tuple[str, ...] = ()
-    """Embodiments written only to evaluation shards, besides episodes flagged `held_out` in meta/lap.json."""
-    val_fraction: float = Field(0.025, ge=0, lt=1)
-    """Fraction of the non-held-out episodes, chosen by a hash of the episode id, that form the validation split."""
-    split_seed: int = 0
-    """Seed of the episode hash behind the validation split."""
-    block_episodes: int = Field(32, gt=0)
-    """Episodes per work block (one Ray task) of a LeRobot dataset; an RLDS block is one shard file."""
-    max_skip_fraction: float = Field(0.05, ge=0, le=1)
-    """Most episodes of a source that may be skipped (counted by reason) before the stage fails."""
-    skip_invalid: bool = False
-    """Count episodes that fail validation (non-finite pose, bad image) or do not decode (a corrupt video, frame
-    table or record: "unreadable") as skipped instead of failing."""
-    success_only: bool = True
-    """Apply each entry's success filter (DROID)."""
-
-    @field_validator("entries", mode="before")
-    @classmethod
-    def _entry_names(cls, entries: Any) -> Any:
-        if not isinstance(entries, dict):
-            return entries
-        out = {}
-        for name, fields in entries.items():
-            if isinstance(fields, dict):
-                if fields.get("name", name) != name:
-                    raise ValueError(f"entry {name!r} has name {fields['name']!r}; leave it out or make them equal")
-                fields = {**fields, "name": name}
-            out[name] = fields
-        return out
-
-    @model_validator(mode="after")
-    def _known_mixture(self) -> DataConfig:
-        if self.mixture not in self.mixtures:
-            raise FieldError("mixture", f"mixture {self.mixture!r} is not one of the mixtures: {sorted(self.mixtures)}")
-        shadowing = sorted(set(self.entries) & set(TABLE))
-        if shadowing:
-            raise FieldError(
-                "entries", f"entries {shadowing} have the names of built-in entries; give yours other names"
-            )
-        for name, sources in self.mixtures.items():
-            names = [s.name for s in sources]
-            if not names or len(set(names)) != len(names):
-                raise FieldError(f"mixtures.{name}", f"expected unique source names, got {names}")
-            for i, source in enumerate(sources):
-                if isinstance(source.entry, str) and source.entry not in self.entries and source.entry not in TABLE:
-                    known = ", ".join(sorted({*TABLE, *self.entries}))
-                    where = f"mixtures.{name}[{i}].entry"
-                    raise FieldError(
-                        where, f"({source.name}) no standardization entry {source.entry!r}; known: {known}"
-                    )
-        return self
-
-    @property
-    def sources(self) -> tuple[SourceConfig, ...]:
-        """The sources of the selected mixture."""
-        return self.mixtures[self.mixture]
-
-    def entry_for(self, source: SourceConfig) -> DatasetEntry:
-        """The standardization entry of a source: written out in it, one of `entries`, or a built-in one."""
-        return source.entry if isinstance(source.entry, DatasetEntry) else get_entry(source.entry, self.entries)
-
-
-class StatsConfig(Section):
-    out_dir: str = "outputs/stats"
-    """One <dataset>.json per source, global.json, held_out/<embodiment>.json, episodes.parquet and manifest.json."""
-    num_bins: int = Field(4096, ge=16)
-    """Histogram bins of the streaming quantile sketch (error <= 2 range / (bins - 1))."""
-    global_method: Literal["union", "pooled"] = "union"
-    """union: q01 = min of the per-dataset q01s, q99 = max of the q99s (reference); pooled: true mixture quantiles."""
-    executor: Literal["ray", "local"] = "ray"
-    """ray: one Ray task per block (the cluster when RAY_ADDRESS is set); local: in this process (tests, debugging)."""
-    num_cpus: int | None = Field(None, ge=1)
-    """CPUs of the local Ray instance; None: every core. Ignored when RAY_ADDRESS is set."""
-    progress: bool = True
-    """Show a progress bar over blocks."""
-
-
-class ShardsConfig(Section):
-    out_dir: str = "outputs/shards"
-    """train/, val/, eval/<embodiment>/ Parquet shards, tokenizers/, stats/ and manifest.json."""
-    work_dir: str | None = None
-    """Resumable intermediate files (per-block bucket files, markers). None: `<out_dir>.work`, beside out_dir."""
-    stats_dir: str = "outputs/stats"
-    """What the stats stage wrote (its out_dir): the normalization statistics and the episode index."""
-    image_size: int = Field(64, gt=0)
-    """Images are resized with padding to image_size x image_size (64: the CPU presets; 224: PaliGemma)."""
-    jpeg_quality: int = Field(95, ge=1, le=100)
-    """JPEG quality of the stored images."""
-    ee_frame_prob: float = Field(0.5, ge=0, le=1)
-    """Probability that a sample's language-action is written in the end-effector frame (reference: 0.5)."""
-    ee_frame_needs_wrist: bool = True
-    """Only episodes with a wrist camera get the end-effector frame (the reference); false: every episode (paper)."""
-    use_paraphrases: bool = True
-    """Draw each sample's instruction among the episode's instruction and its paraphrases."""
-    vqa_fraction: float = Field(0.0, ge=0, le=0.5)
-    """Share of the rows that are motion-prediction VQA items, for lap_cotrain (reference pred_prob: 0.3)."""
-    vqa_wrist_prob: float = Field(0.2, ge=0, le=1)
-    """A VQA item shows two wrist frames with this probability, else two primary frames (reference: 0.2)."""
-    num_samples: int | None = Field(None, gt=0)
-    """Training robot rows. None: as many as the mixture allows without repeating a step; more repeats steps."""
-    rows_per_shard: int = Field(8192, gt=0)
-    """Rows per Parquet file."""
-    rows_per_group: int = Field(256, gt=0)
-    """Rows per Parquet row group: the loader's unit of reading and of rank sharding; divides rows_per_shard."""
-    rows_per_bucket: int = Field(4096, gt=0)
-    """Target rows per shuffle bucket; the number of buckets grows with the data, so memory does not."""
-    seed: int = 0
-    """Seed of every draw (frame, paraphrase, mixture selection, VQA, shuffle order)."""
-    fast_vocab_size: int = Field(512, gt=0)
-    """BPE vocabulary of the FAST tokenizer fitted on training chunks (pi05_fast baseline)."""
-    fast_scale: float = Field(10.0, gt=0)
-    """FAST DCT coefficient scale before rounding (max error 0.5 sqrt(H) / scale)."""
-    fast_fit_rows: int = Field(20000, gt=0)
-    """Training chunks the FAST tokenizer is fitted on (the first rows of the shuffled train split)."""
-    text_vocab_size: int = Field(2048, gt=0)
-    """Ids of the BPE text tokenizer (the tiny preset's vocab); 128 + fast_vocab_size top ids are reserved."""
-    text_fit_rows: int = Field(100000, gt=0)
-    """Training rows whose prompts and targets the text tokenizer is trained on."""
-    text_split_digits: bool = True
-    """One token per digit in the trained text tokenizer, as Gemma's; false: BPE merges whole numbers."""
-    executor: Literal["ray", "local"] = "ray"
-    """ray: Ray tasks per block and per output shard (the cluster when RAY_ADDRESS is set); local: this process."""
-    num_cpus: int | None = Field(None, ge=1)
-    """CPUs of the local Ray instance; None: every core. Ignored when RAY_ADDRESS is set."""
-    progress: bool = True
-    """Show progress bars."""
-
-    @model_validator(mode="after")
-    def _groups_divide_shards(self) -> ShardsConfig:
-        if self.rows_per_shard % self.rows_per_group:
-            raise FieldError(
-                "rows_per_group",
-                f"rows_per_group ({self.rows_per_group}) must divide rows_per_shard ({self.rows_per_shard})",
-            )
-        if self.text_vocab_size - 128 - self.fast_vocab_size < 512:
-            raise FieldError(
-                "text_vocab_size",
-                f"text_vocab_size ({self.text_vocab_size}) must leave >= 512 learned ids beside the "
-                f"128 + fast_vocab_size ({self.fast_vocab_size}) reserved ones",
-            )
-        return self
-
-    @property
-    def resolved_work_dir(self) -> str:
-        return self.work_dir or f"{self.out_dir.rstrip('/')}.work"
-
-
-class LoaderConfig(Section):
-    batch_size: int = Field(32, gt=0)
-    """Samples per batch on each rank."""
-    num_workers: int = Field(0, ge=0)
-    """torch DataLoader worker processes that decode and collate (0: in the training process)."""
-    prefetch_batches: int = Field(2, ge=1)
-    """Batches each worker keeps ready."""
-    seed: int = 0
-    """Seed of the per-epoch order and of the augmentation."""
-    shuffle: bool = True
-    """Permute row groups and rows within them each epoch (the shards are globally shuffled once already)."""
-    vqa: bool = False
-    """Read the motion-prediction VQA rows (lap_cotrain); otherwise they are skipped."""
-    pad_multiple: int | None = Field(16, gt=0)
-    """Pad each batch's text to its longest sequence rounded up to this multiple (padding is masked, so only its
-    compute is saved: ~25% of a tiny step at 64 px). None: always to model.max_token_len (fixed shapes, what a
-    compiled model wants; a compiled model always gets that)."""
-    truncation: Literal["count", "error"] = "count"
-    """Token sequences longer than max_token_len: cut and counted (reported), or an error."""
-    augment: bool = True
-    """Image augmentation on the training split (never on VQA samples)."""
-    crop_scale: float = Field(0.95, gt=0, le=1)
-    """Random crop to this fraction of each side, then resize back (reference: 0.95)."""
-    rotation_deg: float = Field(5.0, ge=0)
-    """Random rotation within +-this many degrees."""
-    brightness: float = Field(0.2, ge=0)
-    """Color jitter: brightness factor in [1 - b, 1 + b]."""
-    contrast: float = Field(0.2, ge=0)
-    """Color jitter: contrast factor in [1 - c, 1 + c]."""
-    saturation: float = Field(0.2, ge=0)
-    """Color jitter: saturation factor in [1 - s, 1 + s]."""
-    wrist_dropout_prob: float = Field(0.1, ge=0, le=1)
-    """The wrist image is blacked out with this probability (training only)."""
-    keep_black_prob: float = Field(0.2, ge=0, le=1)
-    """A blacked-out wrist image stays marked valid with this probability (reference random_mask_prob)."""
-
-
-# --------------------------------------------------------------------------------------------------
-# sim: robosuite demonstrations (the embedded default dataset) and the closed-loop evaluation env
-# --------------------------------------------------------------------------------------------------
-
-
-class ClosedLoopConfig(Section):
-    num_trials: int = Field(20, gt=0)
-    """Seeded trials per (embodiment, task)."""
-    actions_per_query: int = Field(4, gt=0)
-    """Actions of each predicted chunk executed before the policy is queried again (reference: 8 of 16; 4 doubles
-    the tiny LAP's success on the seen arm, docs/results.md)."""
-    time_limit_s: float | None = Field(None, gt=0)
-    """Simulated seconds before a trial counts as failed. None: the task's own (lift 10, stack and pick_place 16)."""
-    seed: int = Field(1000, ge=0)
-    """Trial i starts from seed + i; apart from the demonstrations' seeds, equal for every policy."""
-    num_videos: int = Field(2, ge=0)
-    """Trials per (embodiment, task) saved as mp4 when a video directory is given."""
-    render: bool = True
-    """Render the cameras; false gives observations without images (for policies that do not look)."""
-
-
-class DemoNoiseConfig(Section):
-    """Demonstrator noise of the training arms' recordings (lap.sim.recorder.DemoNoise; DART): the expert's targets
-    are sent with a smooth random offset while the recorded action stays the expert's, so the data shows how to
-    get back to the expert's path. 0 (the default) records the plain expert."""
-
-    translation_m: float = Field(0.0, ge=0, le=0.05)
-    """Stationary std of the position offset per axis, m."""
-    rotation_deg: float = Field(0.0, ge=0, le=20)
-    """Stationary std of the rotation offset per axis (a rotation vector in the gripper frame), degrees."""
-    correlation_s: float = Field(0.5, gt=0)
-    """Correlation time of the offsets (an Ornstein-Uhlenbeck process), s."""
-
-
-class SimConfig(Section):
-    out_dir: str = "data/sim"
-    """One LeRobot v3.0 dataset per (embodiment, task), <out_dir>/<embodiment>__<task>/, and manifest.json."""
-    training_embodiments: tuple[str, ...] = ("panda", "sawyer", "iiwa")
-    """Arms whose demonstrations are training data (lap/sim/embodiments.py)."""
-    held_out_embodiments: tuple[str, ...] = ("ur5e", "kinova3", "custom_panda")
-    """Arms recorded as held out (meta/lap.json held_out: true): evaluation and fine-tuning data only."""
-    tasks: tuple[str, ...] = ("lift", "stack", "pick_place")
-    """Tasks recorded on every arm (lap/sim/tasks.py)."""
-    training_episodes: int = Field(6, ge=0)
-    """Successful demonstrations per (training arm, task)."""
-    held_out_episodes: int = Field(2, ge=0)
-    """Successful demonstrations per (held-out arm, task)."""
-    image_size: int = Field(64, ge=8)
-    """Camera images are image_size x image_size (64: the CPU presets)."""
-    fps: int = Field(10, gt=0)
-    """Control and recording rate; must divide the 500 Hz physics rate."""
-    seed: int = 0
-    """Seed of every demonstration (placement, joint noise, expert style, instruction)."""
-    max_failure_rate: float = Field(0.2, ge=0, lt=1)
-    """Expert failures (discarded, counted in the manifest) a block may have, as a fraction of its attempts (rounded
-    up to whole episodes); more fail the stage."""
-    demo_noise: DemoNoiseConfig = DemoNoiseConfig()
-    """Demonstrator noise on the training arms' recordings (held-out arms are recorded clean: they are the
-    evaluation and fine-tuning data)."""
-    executor: Literal["ray", "local"] = "ray"
-    """ray: one Ray task per (embodiment, task) block (the cluster when RAY_ADDRESS is set); local: this process."""
-    num_cpus: int | None = Field(None, ge=1)
-    """CPUs of the local Ray instance; None: every core. Ignored when RAY_ADDRESS is set."""
-    progress: bool = True
-    """Show a progress bar over blocks."""
-    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
-    """`lap sim eval` and the closed-loop evaluation."""
-
-    @model_validator(mode="after")
-    def _known_names(self) -> SimConfig:
-        from lap.sim.embodiments import EMBODIMENTS
-        from lap.sim.tasks import TASKS
-
-        for field in ("training_embodiments", "held_out_embodiments"):
-            for name in getattr(self, field):
-                if name not in EMBODIMENTS:
-                    raise FieldError(field, f"unknown embodiment {name!r}; known: {', '.join(EMBODIMENTS)}")
-        for name in self.tasks:
-            if name not in TASKS:
-                raise FieldError("tasks", f"unknown task {name!r}; known: {', '.join(TASKS)}")
-        both = set(self.training_embodiments) & set(self.held_out_embodiments)
-        if both:
-            raise FieldError("held_out_embodiments", f"embodiments both training and held out: {sorted(both)}")
-        if self.image_size % 2:
-            raise FieldError("image_size", f"image_size must be even (video), got {self.image_size}")
-        if 500 % self.fps:
-            raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
-        return self
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1294,19 +635,7 @@ class ClosedLoopEvalConfig(Section):
 
     @model_validator(mode="after")
     def _known_names(self) -> ClosedLoopEvalConfig:
-        from lap.sim.embodiments import EMBODIMENTS
-        from lap.sim.tasks import TASKS
-
-        for field in ("seen_embodiments", "unseen_embodiments"):
-            for name in getattr(self, field):
-                if name not in EMBODIMENTS:
-                    raise FieldError(field, f"unknown embodiment {name!r}; known: {', '.join(EMBODIMENTS)}")
-        for name in self.tasks:
-            if name not in TASKS:
-                raise FieldError("tasks", f"unknown task {name!r}; known: {', '.join(TASKS)}")
-        both = set(self.seen_embodiments) & set(self.unseen_embodiments)
-        if both:
-            raise FieldError("unseen_embodiments", f"embodiments both seen and unseen: {sorted(both)}")
+        check_arms_and_tasks(self, ("seen_embodiments", "unseen_embodiments"), what="seen and unseen")
         return self
 
 
@@ -1509,7 +838,7 @@ class RetrainConfig(Section):
     @model_validator(mode="after")
     def _population_is_evaluated(self) -> RetrainConfig:
         loop, population = self.evaluation.closed_loop, self.gate.closed_loop.population
-        if loop is None:  # the evaluate stage's: checked when resolved (lap.ops.retrain.runner)
+        if loop is None:  # the evaluate stage's: checked when resolved (lap.retrain.runner)
             return self
         if not loop.enabled and not self.gate.offline.metrics:
             raise FieldError(
@@ -1547,6 +876,10 @@ class ProfileConfig(Section):
         return values
 
 
+def _default_model() -> ModelConfig:
+    return ModelConfig.model_validate({"preset": "tiny"})
+
+
 class Params(Section):
     """params.yaml. Each field is one stage's section."""
 
@@ -1581,7 +914,8 @@ class Params(Section):
     @classmethod
     def _reference_vla0_default(cls, raw: Any) -> Any:
         """Without pretrain.model_overrides, the reference convention's VLA-0 is the reference's (10 steps, 390)."""
-        if not isinstance(raw, dict) or (raw.get("language_action") or {}).get("convention") != "reference":
+        lang = raw.get("language_action") if isinstance(raw, dict) else None  # a dict, or a section object
+        if (lang.get("convention") if isinstance(lang, dict) else getattr(lang, "convention", None)) != "reference":
             return raw
         pretrain = raw.get("pretrain") or {}
         if not isinstance(pretrain, dict) or "model_overrides" in pretrain:

@@ -21,7 +21,6 @@ stage's wall time).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import json
@@ -34,8 +33,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from lap.config import EvaluateConfig, Params, load_params
-from lap.data.blocks import task_runtime
+from lap.config import EvaluateConfig, Params
 from lap.data.shard_files import load_manifest
 from lap.eval import analyses as an
 from lap.eval.closed_loop import ClosedLoopResult, PolicySource, TrialBlock, plan_blocks, run_blocks, summarize
@@ -51,7 +49,8 @@ from lap.eval.runs import (
 )
 from lap.eval.stages import stage_seconds
 from lap.eval.tracking import EvalRuns
-from pipelines._stage import entry_point
+from lap.tasks import task_runtime
+from pipelines._stage import entry_point, stage_params, stage_parser
 
 logger = logging.getLogger("pipelines.evaluate")
 
@@ -137,13 +136,13 @@ def _closed_loop(
     }
 
 
-def _check_conventions(refs: Sequence[CheckpointRef], params: Params) -> None:
-    """Each checkpoint is evaluated in its own language_action convention; a params file that sets another is
-    refused before any work (lap.train.checkpoint.checkpoint_convention)."""
-    from lap.train.checkpoint import checkpoint_convention, read_config
+def _check_language_action(refs: Sequence[CheckpointRef], params: Params) -> None:
+    """Each checkpoint is evaluated with its own language_action settings; a params file that sets another value
+    is refused before any work (lap.train.checkpoint.checkpoint_language_action)."""
+    from lap.train.checkpoint import checkpoint_language_action, read_config
 
     for ref in refs:
-        checkpoint_convention(read_config(ref.path), params.language_action, what=f"evaluating {ref.path}")
+        checkpoint_language_action(read_config(ref.path), params.language_action, what=f"evaluating {ref.path}")
 
 
 def check_trial_seeds(cfg: EvaluateConfig) -> dict[str, Any]:
@@ -378,7 +377,7 @@ def run(params: Params) -> dict[str, Any]:
     families = scaling_checkpoints(cfg.pretrain_dir, cfg.scaling_presets)
     finetuned = finetune_checkpoints(cfg.finetune_dir)
     every = compared + [r for f in families.values() for r in f] + [r for run in finetuned for r in run]
-    _check_conventions(every, params)
+    _check_language_action(every, params)
     seeds = check_trial_seeds(cfg) if cfg.closed_loop.enabled else None
     dataset = ",".join(sorted(load_manifest(cfg.shards_dir)["mixture"]))
     ml = EvalRuns(params.tracking, _key(cfg, every), dataset)
@@ -432,11 +431,8 @@ def run(params: Params) -> dict[str, Any]:
 
 @entry_point(logger)
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", default="params.yaml", help="params file (evaluate:, tracking:)")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    manifest = run(load_params(args.params))
+    args = stage_parser("evaluate", __doc__, executors=None).parse_args(argv)
+    manifest = run(stage_params(args)[0])
     logger.info("evaluate: MLflow parent run %s; %s", manifest["parent_run_id"], manifest["metrics"])
 
 

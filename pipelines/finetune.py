@@ -7,7 +7,7 @@
 Fine-tunes a pre-trained checkpoint (by default the one named in <finetune.pretrained_dir>/
 <method>-<preset>.json, the pretrain stage's manifest) on a held-out embodiment with N demonstrations:
 the shards stage's eval/<embodiment> split is cut into N training episodes and the remaining
-validation episodes (lap/train/finetune_data.py), and the model keeps the checkpoint's architecture
+validation episodes (lap/data/shards/finetune.py), and the model keeps the checkpoint's architecture
 with lambda = finetune.language_loss_weight (0.4). With `finetune.mixture: NAME` (your own data, a
 mixture of data.mixtures) the pool is that mixture instead: this stage builds its stats and shards
 under <finetune.data_dir>/<NAME>/ (its own statistics, the checkpoint's tokenizers; docs/your-data.md).
@@ -17,18 +17,19 @@ evaluation can use the others.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
-from lap.config import ModelConfig, Params
+from lap.config import Params
+from lap.data.shards.finetune import held_out_embodiments, make_finetune_shards, make_mixture_finetune_shards
+from lap.model.config import derive
 from lap.train import driver
-from lap.train.checkpoint import TOKENIZER, checkpoint_convention, describe_weights, read_config
-from lap.train.finetune_data import held_out_embodiments, make_finetune_shards, make_mixture_finetune_shards
+from lap.train.checkpoint import TOKENIZER, checkpoint_language_action, describe_weights, read_config
 from lap.train.job import TrainJob, absolute, make_job
-from pipelines._stage import entry_point
+from pipelines._stage import entry_point, stage_params, stage_parser
 
 logger = logging.getLogger("pipelines.finetune")
 
@@ -47,12 +48,9 @@ def finetune_job(
     params: Params, checkpoint: Path, embodiment: str, num_episodes: int, data_dir: Path, base: Path
 ) -> TrainJob:
     pretrained = read_config(checkpoint)
-    convention = checkpoint_convention(pretrained, params.language_action, what=f"fine-tuning {checkpoint}")
-    lang = params.language_action.model_copy(update={"convention": convention})
+    lang = checkpoint_language_action(pretrained, params.language_action, what=f"fine-tuning {checkpoint}")
     cfg = params.finetune
-    model = ModelConfig.model_validate(
-        {**pretrained.model.model_dump(mode="json"), "language_loss_weight": cfg.language_loss_weight}
-    )
+    model = derive(pretrained.model, language_loss_weight=cfg.language_loss_weight)
     train = cfg.model_copy(update={"shards_dir": str(data_dir), "tokenizer_dir": str(checkpoint / TOKENIZER)})
     tags = {"embodiment": embodiment, "num_episodes": str(num_episodes), "pretrained_run_key": pretrained.run_key}
     return make_job(
@@ -61,10 +59,62 @@ def finetune_job(
     )  # fmt: skip
 
 
+def run(
+    params: Params,
+    *,
+    method: str | None = None,
+    preset: str | None = None,
+    episodes: int | None = None,
+    embodiment: str | None = None,
+    mixture: str | None = None,
+    checkpoint: Path | None = None,
+    out: Path | None = None,
+    base: Path | None = None,
+) -> dict[str, Any]:
+    """Fine-tune the pre-trained `method` at `preset` (default: model.variant, model.preset; or `checkpoint`) on
+    `episodes` demonstrations (default: finetune.num_episodes[0]) of a held-out `embodiment` (default:
+    finetune.target_embodiment or the shards' first), or of your own `mixture` (default: finetune.mixture), and
+    write the manifest to `out` (default: under finetune.out_dir). Returns the manifest."""
+    base = (base or Path.cwd()).resolve()
+    cfg = params.finetune
+    method, preset = method or params.model.variant, preset or params.model.preset
+    checkpoint = checkpoint or pretrained_checkpoint(params, method, preset, base)
+    num_episodes = episodes or cfg.num_episodes[0]
+    mixture = mixture or cfg.mixture
+    # before any data is built: the params file's language_action must be the checkpoint's, which a mixture's
+    # shards are then written with
+    lang = checkpoint_language_action(read_config(checkpoint), params.language_action, what=f"fine-tuning {checkpoint}")
+    params = params.model_copy(update={"language_action": lang})
+    if mixture is not None:
+        embodiment = embodiment or cfg.target_embodiment
+        name = embodiment or mixture
+        data_dir = Path(absolute(cfg.data_dir, base)) / f"{mixture}-{name}-{num_episodes}"
+        data = make_mixture_finetune_shards(
+            params, mixture, embodiment, num_episodes, seed=cfg.episode_seed, checkpoint=checkpoint, base=base,
+            build_dir=Path(absolute(cfg.data_dir, base)) / mixture, out_dir=data_dir, rows_per_group=ROWS_PER_GROUP,
+        )  # fmt: skip
+        embodiment = name
+    else:
+        source = Path(absolute(cfg.shards_dir, base))
+        embodiment = embodiment or cfg.target_embodiment or _first_held_out(source)
+        data_dir = Path(absolute(cfg.data_dir, base)) / f"{embodiment}-{num_episodes}"
+        data = make_finetune_shards(
+            source, embodiment, num_episodes, seed=cfg.episode_seed, out_dir=data_dir, rows_per_group=ROWS_PER_GROUP
+        )
+    job = finetune_job(params, checkpoint, embodiment, num_episodes, data_dir, base)
+    out = out or base / cfg.out_dir / f"{job.method}-{job.model.preset}-{embodiment}-{num_episodes}.json"
+    extra = {
+        "pretrained_checkpoint": str(checkpoint),
+        "init_weights": describe_weights(checkpoint),  # the pre-trained checkpoint's inference (EMA) weights
+        "finetune_data": str(data_dir),
+        **data["finetune"],
+    }
+    return driver.run(job, out, extra=extra)
+
+
 @entry_point(logger)
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="pipelines.finetune", description=__doc__.splitlines()[0])
-    driver.add_common_args(parser)
+    parser = stage_parser("finetune", __doc__)
     parser.add_argument("--method", help="pre-trained method (default: model.variant)")
     parser.add_argument("--preset", help="its model preset (default: model.preset)")
     parser.add_argument("--episodes", type=int, help="demonstrations (default: finetune.num_episodes[0])")
@@ -73,42 +123,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--from", dest="checkpoint", type=Path, help="pre-trained checkpoint directory")
     parser.add_argument("--out", type=Path, help="manifest JSON (default: under finetune.out_dir)")
     args = parser.parse_args(argv)
-    driver.setup_logging()
-    params, base = driver.load_params(args, "finetune")
-    cfg = params.finetune
-    method, preset = args.method or params.model.variant, args.preset or params.model.preset
-    checkpoint = args.checkpoint or pretrained_checkpoint(params, method, preset, base)
-    num_episodes = args.episodes or cfg.num_episodes[0]
-    mixture = args.mixture or cfg.mixture
-    if mixture is not None:
-        embodiment = args.embodiment or cfg.target_embodiment
-        name = embodiment or mixture
-        data_dir = Path(absolute(cfg.data_dir, base)) / f"{mixture}-{name}-{num_episodes}"
-        data = make_mixture_finetune_shards(
-            params, mixture, embodiment, num_episodes, checkpoint=checkpoint, base=base,
-            build_dir=Path(absolute(cfg.data_dir, base)) / mixture, out_dir=data_dir, rows_per_group=ROWS_PER_GROUP,
-        )  # fmt: skip
-        embodiment = name
-    else:
-        source = Path(absolute(cfg.shards_dir, base))
-        embodiment = args.embodiment or cfg.target_embodiment or _first_held_out(source)
-        data_dir = Path(absolute(cfg.data_dir, base)) / f"{embodiment}-{num_episodes}"
-        data = make_finetune_shards(
-            source, embodiment, num_episodes, seed=cfg.episode_seed, out_dir=data_dir, rows_per_group=ROWS_PER_GROUP
-        )
-    job = finetune_job(params, checkpoint, embodiment, num_episodes, data_dir, base)
-    out = args.out or base / cfg.out_dir / f"{job.method}-{job.model.preset}-{embodiment}-{num_episodes}.json"
-    extra = {
-        "pretrained_checkpoint": str(checkpoint),
-        "init_weights": describe_weights(checkpoint),  # the pre-trained checkpoint's inference (EMA) weights
-        "finetune_data": str(data_dir),
-        **data["finetune"],
-    }
-    driver.run(job, out, extra=extra)
+    params, base = stage_params(args)
+    run(params, method=args.method, preset=args.preset, episodes=args.episodes, embodiment=args.embodiment,
+        mixture=args.mixture, checkpoint=args.checkpoint, out=args.out, base=base)  # fmt: skip
 
 
 def _first_held_out(shards_dir: Path) -> str:
-    from lap.data.shards import load_manifest
+    from lap.data.shard_files import load_manifest
 
     names = held_out_embodiments(load_manifest(shards_dir))
     if not names:

@@ -11,17 +11,16 @@ logged as the artifacts of a run in <prefix>-report, and the evaluate run is tag
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 from pathlib import Path
 from typing import Any
 
-from lap.config import Params, TrackingConfig, load_params
+from lap.config import Params, TrackingConfig
 from lap.eval.report import latest_parent_run, load_report_data, write_report
 from lap.tracking import create_run, experiment_name, make_client, run_name, run_tags
-from pipelines._stage import entry_point
+from pipelines._stage import entry_point, stage_params, stage_parser
 
 logger = logging.getLogger("pipelines.report")
 
@@ -77,15 +76,13 @@ def run(params: Params, *, run_id: str | None = None, latest: bool = False, out_
 
 @entry_point(logger)
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", default="params.yaml", help="params file (report:, tracking:)")
+    parser = stage_parser("report", __doc__, executors=None)
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--run-id", default=None, help="evaluate parent run to report on")
     which.add_argument("--latest", action="store_true", help="the newest finished evaluate run in MLflow")
     parser.add_argument("--out-dir", default=None, help="override report.out_dir")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    manifest = run(load_params(args.params), run_id=args.run_id, latest=args.latest, out_dir=args.out_dir)
+    manifest = run(stage_params(args)[0], run_id=args.run_id, latest=args.latest, out_dir=args.out_dir)
     logger.info("report: %s (MLflow run %s)", manifest["html"], manifest["report_run_id"])
 
 

@@ -6,12 +6,12 @@ rate per embodiment, discarded failures, seconds). Each (embodiment, task) block
 local Ray instance on this machine's cores, or the cluster when RAY_ADDRESS is set. Deterministic for
 `sim.seed`: episode seeds depend only on (seed, embodiment, task, attempt).
 
-    python -m pipelines.sim [--params params.yaml] [--set sim.training_episodes=4 ...]
+    python -m pipelines.sim [--params params.yaml] [--set sim.training_episodes=4 ...] [--executor ray|local]
+                            [--num-cpus N]
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -23,8 +23,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from lap.config import SimConfig, apply_overrides, load_params
-from pipelines._stage import entry_point
+from lap.config import Params, SimConfig
+from pipelines._stage import entry_point, stage_params, stage_parser
 
 logger = logging.getLogger("pipelines.sim")
 
@@ -44,7 +44,7 @@ class BlockJob:
     fps: int
     seed: int
     max_failure_rate: float
-    noise: dict[str, float] | None = None  # lap.sim.recorder.DemoNoise fields (training arms only)
+    noise: dict[str, float] | None = None  # sim.demo_noise's fields (training arms only)
 
 
 def list_jobs(cfg: SimConfig) -> list[BlockJob]:
@@ -79,8 +79,9 @@ def record_job(job: BlockJob) -> dict[str, Any]:
     from lap.sim import import_robosuite_quietly
 
     import_robosuite_quietly()
+    from lap.sim.config import DemoNoiseConfig
     from lap.sim.embodiments import get_embodiment
-    from lap.sim.recorder import DemoNoise, record_block
+    from lap.sim.recorder import record_block
     from lap.sim.tasks import get_task
 
     stats = record_block(
@@ -93,7 +94,7 @@ def record_job(job: BlockJob) -> dict[str, Any]:
         fps=job.fps,
         seed=job.seed,
         max_failure_rate=job.max_failure_rate,
-        noise=DemoNoise(**job.noise) if job.noise else None,
+        noise=DemoNoiseConfig(**job.noise) if job.noise else None,
     )
     return {**dataclasses.asdict(stats), "expert_success_rate": stats.expert_success_rate}
 
@@ -120,10 +121,13 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return dict(out)
 
 
-def run(cfg: SimConfig) -> dict[str, Any]:
-    """Record every block and write the manifest; returns it."""
-    from lap.data.blocks import run_tasks
+def run(params: Params) -> dict[str, Any]:
+    """Record every block of the `sim` section and write the manifest; returns it."""
+    from lap.tasks import run_tasks
 
+    cfg = params.sim
+    os.environ.setdefault("MUJOCO_GL", "egl")  # inherited by the local Ray workers
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     start = time.perf_counter()
     out_dir = Path(cfg.out_dir)
     jobs = list_jobs(cfg)
@@ -162,19 +166,8 @@ def run(cfg: SimConfig) -> dict[str, Any]:
 
 @entry_point(logger)
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m pipelines.sim", description=__doc__.splitlines()[0])
-    parser.add_argument("--params", default="params.yaml", help="params file (section `sim`)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S"
-    )
-    os.environ.setdefault("MUJOCO_GL", "egl")  # inherited by the local Ray workers
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    params = load_params(args.params)
-    if args.overrides:
-        params = apply_overrides(params, args.overrides)
-    run(params.sim)
+    args = stage_parser("sim", __doc__, num_cpus=True).parse_args(argv)
+    run(stage_params(args)[0])
 
 
 if __name__ == "__main__":

@@ -1,31 +1,29 @@
 """DVC stage `stats`: per-dataset and global normalization statistics of states and action chunks.
 
-    python -m pipelines.stats [--params params.yaml] [--executor ray|local] [--num-cpus N]
+    python -m pipelines.stats [--params params.yaml] [--set KEY=VALUE ...] [--executor ray|local] [--num-cpus N]
 
-Reads the `data` and `stats` sections. Writes stats.out_dir (lap/data/stats.py): one JSON per source,
+Reads the `data` and `stats` sections. Writes stats.out_dir (lap/data/shards/stats.py): one JSON per source,
 global.json, held_out/<embodiment>.json, episodes.parquet and manifest.json. Runs one Ray task per
 block: a local Ray instance, or the cluster at $RAY_ADDRESS (`ray job submit -- python -m pipelines.stats`).
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from typing import Any
 
-from lap.config import DataConfig, StatsConfig, load_params
-from lap.data.stats import run_stats, summary_lines
-from pipelines._stage import entry_point
+from lap.config import Params
+from lap.data.shards.stats import run_stats, summary_lines
+from pipelines._stage import entry_point, stage_params, stage_parser
 
 logger = logging.getLogger("pipelines.stats")
 
 
-def run(data: DataConfig, cfg: StatsConfig, convention: str = "exact") -> dict[str, Any]:
-    """The stage body, shared by DVC and `ray job submit` (`lap stats` calls the same library function).
-
-    `convention` is language_action.convention (the chunks the action statistics are taken over)."""
-    manifest = run_stats(data, cfg, convention=convention)
+def run(params: Params) -> dict[str, Any]:
+    """The stage body, shared by DVC, `ray job submit` and `lap stats`: the `data` section's statistics under
+    `stats`, over the chunks of language_action.convention."""
+    manifest = run_stats(params.data, params.stats, convention=params.language_action.convention)
     for line in summary_lines(manifest):
         logger.info("stats: %s", line)
     return manifest
@@ -33,17 +31,8 @@ def run(data: DataConfig, cfg: StatsConfig, convention: str = "exact") -> dict[s
 
 @entry_point(logger)
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--params", default="params.yaml", help="params file (its data:, stats: and language_action.convention)"
-    )
-    parser.add_argument("--executor", choices=["ray", "local"], default=None, help="override stats.executor")
-    parser.add_argument("--num-cpus", type=int, default=None, help="override stats.num_cpus")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    params = load_params(args.params)
-    overrides = {k: v for k, v in (("executor", args.executor), ("num_cpus", args.num_cpus)) if v is not None}
-    run(params.data, params.stats.model_copy(update=overrides), params.language_action.convention)
+    args = stage_parser("stats", __doc__, num_cpus=True).parse_args(argv)
+    run(stage_params(args)[0])
 
 
 if __name__ == "__main__":

@@ -12,42 +12,43 @@ The same grids run as DVC experiments: `dvc exp run --queue -S pretrain.optim.lr
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
-from lap.train import driver
+from lap.config import Params
 from lap.train.sweep import run_sweep
-from pipelines._stage import entry_point
+from pipelines._stage import entry_point, stage_params, stage_parser
 
 logger = logging.getLogger("pipelines.sweep")
 
 
-@entry_point(logger)
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="pipelines.sweep", description=__doc__.splitlines()[0])
-    parser.add_argument("--params", default="params.yaml", help="params file")
-    parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
-        help="override a params value (YAML); repeatable",
-    )  # fmt: skip
-    parser.add_argument("--grid", help="which sweep.grids entry (default: sweep.grid)")
-    parser.add_argument("--executor", choices=["tune", "local"], help="override sweep.executor")
-    parser.add_argument("--out", type=Path, help="summary JSON (default: <sweep.out_dir>/<grid>.json)")
-    parser.add_argument("--base-dir", type=Path, help="directory relative paths are resolved against")
-    args = parser.parse_args(argv)
-    driver.setup_logging()
-    params, base = driver.load_params(args, "sweep")
-    grid = args.grid or params.sweep.grid
+def run(
+    params: Params, *, grid: str | None = None, out: Path | None = None, base: Path | None = None
+) -> dict[str, Any]:
+    """Run the sweep grid `grid` (default: sweep.grid) and write its summary to `out` (default:
+    <sweep.out_dir>/<grid>.json); returns the summary."""
+    base = (base or Path.cwd()).resolve()
+    grid = grid or params.sweep.grid
     if grid not in params.sweep.grids:
         raise ValueError(f"--grid {grid!r}: not one of sweep.grids {sorted(params.sweep.grids)}")
-    out = args.out or base / params.sweep.out_dir / f"{grid}.json"
-    summary = run_sweep(params, grid, base=base, out=out)
+    summary = run_sweep(params, grid, base=base, out=out or base / params.sweep.out_dir / f"{grid}.json")
     best = summary["best"]
     if best is not None:
         logger.info("sweep %s: best trial %d (%s = %.4g): %s", grid, best["index"], summary["metric"],
                     best["metric"], best["overrides"])  # fmt: skip
+    return summary
+
+
+@entry_point(logger)
+def main(argv: list[str] | None = None) -> None:
+    parser = stage_parser("sweep", __doc__, executors=("tune", "local"))
+    parser.add_argument("--grid", help="which sweep.grids entry (default: sweep.grid)")
+    parser.add_argument("--out", type=Path, help="summary JSON (default: <sweep.out_dir>/<grid>.json)")
+    args = parser.parse_args(argv)
+    params, base = stage_params(args)
+    run(params, grid=args.grid, out=args.out, base=base)
 
 
 if __name__ == "__main__":

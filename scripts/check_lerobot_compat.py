@@ -6,7 +6,7 @@ it is installed, e.g. a separate environment or a CI job:
     PYTHONPATH=<dir with lerobot and its deps> python scripts/check_lerobot_compat.py
 
 It writes a small dataset (two cameras, vectors of several dtypes, three episodes, two tasks) with
-`lap.data.lerobot.LeRobotWriter`, opens it with `lerobot.datasets.lerobot_dataset.LeRobotDataset`
+`lap.data.readers.lerobot.LeRobotWriter`, opens it with `lerobot.datasets.lerobot_dataset.LeRobotDataset`
 and compares metadata, every frame's numeric features, tasks, video frames (within AV1 tolerance)
 and a `delta_timestamps` action chunk with its padding. Exit status 0 when everything matches.
 
@@ -29,8 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lap.data.lerobot import FeatureSpec, LeRobotWriter  # noqa: E402
+from lap.data.readers.lerobot import FeatureSpec  # noqa: E402
 from lap.data.video import decode_frames  # noqa: E402
+from lap.data.writers.lerobot import LeRobotWriter  # noqa: E402
 
 H, W, FPS = 32, 48, 10
 LENGTHS, TASKS = (7, 12, 5), ("pick up the red cube", "stack the blocks", "pick up the red cube")

@@ -17,7 +17,7 @@ import dataclasses
 import torch
 import torch.nn.functional as F
 
-from lap.config import LoaderConfig
+from lap.data.config import LoaderConfig
 from lap.types import Batch
 
 _GRAY = (0.299, 0.587, 0.114)
@@ -99,7 +99,7 @@ def augmentation_seed(seed: int, epoch: int, index: int) -> int:
 def augment_batch(batch: Batch, cfg: LoaderConfig, generator: torch.Generator) -> Batch:
     """The training augmentation of a batch already on its device (robot samples only)."""
     if batch.is_vqa is None:
-        raise ValueError("augment_batch: the batch has no is_vqa field (collate it with lap.data.loader.Collator)")
+        raise ValueError("augment_batch: the batch has no is_vqa field (collate it with lap.data.collate.Collator)")
     robot_B = ~batch.is_vqa
     images = augment_images(batch.images, robot_B, cfg, generator)
     valid = batch.image_valid

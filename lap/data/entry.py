@@ -1,6 +1,6 @@
 """The standardization entry: what one dataset's layout is, as a validated, frozen record.
 
-An entry tells the reader (lap/data/standardize.py) where a dataset keeps the absolute end-effector
+An entry tells the reader (lap/data/readers/standardize.py) where a dataset keeps the absolute end-effector
 pose (or its joint positions and a kinematic model to compute the pose from), the gripper, the
 cameras and the instruction, and how to read each. The built-in entries (lap/data/entries.yaml) and
 the ones users declare in params.yaml (`data.entries`, or inline as a mixture source's `entry`) are
@@ -190,7 +190,7 @@ class GripperSpec(Spec):
 
 
 class KinematicsSpec(Spec):
-    """End-effector poses computed from joint positions by forward kinematics (lap/data/kinematics.py)."""
+    """End-effector poses computed from joint positions by forward kinematics (lap/data/readers/kinematics.py)."""
 
     model: str = Field(min_length=1)
     """MJCF (.xml, .mjcf) or URDF (.urdf) file of the arm (and gripper, when the end effector is on it); relative

@@ -2,7 +2,7 @@
 
 A `DatasetError` is a ValueError, so the stages and the CLI report it in one line (exit 2) like any other
 bad input. Its message starts with the file or dataset directory and names the episode, record, camera or
-field; `skip_invalid` turns one episode's DatasetError into a counted skip (lap/data/blocks.py).
+field; `skip_invalid` turns one episode's DatasetError into a counted skip (lap/data/shards/blocks.py).
 """
 
 from __future__ import annotations

@@ -25,10 +25,10 @@ import fsspec
 import google_crc32c
 from tqdm import tqdm
 
-from lap.config import FetchConfig, FetchSource
-from lap.data import rlds
-from lap.data.lerobot import LeRobotDataset
-from lap.data.sources import detect_format, lerobot_roots
+from lap.data.config import FetchConfig, FetchSource
+from lap.data.readers import rlds
+from lap.data.readers.lerobot import LeRobotDataset
+from lap.data.readers.sources import detect_format, lerobot_roots
 
 logger = logging.getLogger(__name__)
 

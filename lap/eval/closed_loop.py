@@ -110,8 +110,10 @@ class TrialBlock:
     cfg: ClosedLoopEvalConfig
 
 
-def chunk_policy(policy: EvalPolicy, cfg: ClosedLoopEvalConfig, lang: LanguageActionConfig, name: str) -> Any:
-    """The checkpoint as a simulator chunk policy, through the serving path (no network)."""
+def chunk_policy(policy: EvalPolicy, cfg: ClosedLoopEvalConfig, lang: LanguageActionConfig | None, name: str) -> Any:
+    """The checkpoint as a simulator chunk policy, through the serving path (no network). A loaded checkpoint
+    (lap.train.checkpoint.LoadedPolicy, lang None) brings its own language_action settings and chunk format
+    (LapPolicy.from_loaded); an in-process model without a config needs `lang`."""
     from lap.serve.policy import LapPolicy
     from lap.serve.sim import ServedChunkPolicy
 
@@ -123,7 +125,11 @@ def chunk_policy(policy: EvalPolicy, cfg: ClosedLoopEvalConfig, lang: LanguageAc
         safety=cfg.safety,
         warmup=False,
     )
-    served = LapPolicy(policy.model, policy.tokenizer, policy.norm_stats, cfg=serve, lang=lang, info={"method": name})
+    if lang is None:
+        served = LapPolicy.from_loaded(policy, serve, info={"method": name})
+    else:
+        info = {"method": name}
+        served = LapPolicy(policy.model, policy.tokenizer, policy.norm_stats, cfg=serve, lang=lang, info=info)
     return ServedChunkPolicy(served.infer, frame=cfg.frame, name=name)
 
 
@@ -145,7 +151,7 @@ def _sim_policy(block: TrialBlock, policy: EvalPolicy | None, lang: LanguageActi
         return make_policy(block.source.builtin)
     loaded = _loaded(block.source.checkpoint, block.source.use_ema)
     loaded.model.eval()
-    return chunk_policy(loaded, block.cfg, loaded.config.language_action, block.method)
+    return chunk_policy(loaded, block.cfg, None, block.method)
 
 
 class _EnvCache:
@@ -246,7 +252,7 @@ def run_blocks(
     progress: bool = False,
 ) -> list[list]:
     """Each block's outcomes: as Ray tasks (one core each, blocks with a PolicySource only) or in this process."""
-    from lap.data.blocks import run_tasks
+    from lap.tasks import run_tasks
 
     if executor == "ray" and any(b.source is None for b in blocks):
         raise ValueError("closed loop: Ray workers load policies from a PolicySource; in-process policies run locally")

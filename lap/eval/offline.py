@@ -32,8 +32,8 @@ import torch
 from tqdm import tqdm
 
 from lap.config import LanguageActionConfig, OfflineEvalConfig
-from lap.data.loader import Collator, target_format_for
-from lap.data.samples import row_to_sample
+from lap.data.collate import Collator, target_format_for
+from lap.data.rows import row_to_sample
 from lap.data.shard_files import iter_rows, load_manifest
 from lap.eval.metrics import Sums, chunk_errors, decode_scores, physical_errors
 from lap.language_action import LapText, NormStats, unnormalize
@@ -45,7 +45,7 @@ from lap.types import ACTION_DIM, Batch, LASample, Tokenizer
 logger = logging.getLogger(__name__)
 
 PAD_MULTIPLE = 16
-"""Text padding of evaluation batches: their longest sequence rounded up to this (lap.data.loader.Collator)."""
+"""Text padding of evaluation batches: their longest sequence rounded up to this (lap.data.collate.Collator)."""
 SEEN_SPLIT = "val"
 UNSEEN_PREFIX = "eval/"
 

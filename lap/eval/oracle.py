@@ -6,7 +6,7 @@ unnormalized with the shards' statistics, then the safety limits), wrapped as th
 policy the evaluation uses (lap.serve.sim.ServedChunkPolicy: the request layout, the chunk-to-target
 conversion of lap.sim.env.chunk_targets) and run by the same trial loop (lap.sim.closed_loop.run_trial:
 actions per query, the task's time limit, its success check), from each episode's own seed. An episode
-recorded with demonstrator noise (lap.sim.recorder.DemoNoise) is replayed under the same noise, so the
+recorded with demonstrator noise (lap/sim/noise.py) is replayed under the same noise, so the
 replay passes through the recorded states.
 
 If the chain is right, the oracle succeeds in (almost) every episode the scripted expert succeeded in
@@ -145,9 +145,10 @@ def run_oracle(
     `trials` gives the actions per query, the time limit (None: the task's own) and rendering; its seed and
     trial count are replaced by the episodes' seeds."""
     from lap.sim.closed_loop import EvalResult, run_trial
+    from lap.sim.config import DemoNoiseConfig
     from lap.sim.embodiments import get_embodiment
     from lap.sim.env import SimEnv
-    from lap.sim.recorder import DemoNoise
+    from lap.sim.noise import perturbation
     from lap.sim.tasks import get_task
 
     episodes = recorded_episodes(sim_dir, embodiment, task)[:limit]
@@ -161,11 +162,11 @@ def run_oracle(
     time_limit = trials.time_limit_s if trials.time_limit_s is not None else spec.time_limit_s
     # A demonstration recorded with demonstrator noise is replayed under the same noise: then the states are the
     # recorded ones, and its chunks (the expert's targets relative to those states) send the recorded commands.
-    noise = DemoNoise(**(_side_meta(sim_dir, embodiment, task).get("demo_noise") or {}))
+    noise = DemoNoiseConfig(**(_side_meta(sim_dir, embodiment, task).get("demo_noise") or {}))
     outcomes = []
     with SimEnv(get_embodiment(embodiment), spec, image_size=image_size, fps=fps, render=True) as env:
         for episode, seed in episodes:
-            perturb = noise.process(seed, fps, round(time_limit * fps)) if noise.enabled else None
+            perturb = perturbation(noise, seed, fps, round(time_limit * fps)) if noise.enabled else None
             outcome = run_trial(env, policy, seed=seed, actions_per_query=trials.actions_per_query,
                                 time_limit_s=time_limit, perturb=perturb)  # fmt: skip
             logger.info("oracle %s seed %d: success=%s in %d steps", episode, seed, outcome.success, outcome.steps)

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from lap.config import LanguageActionConfig
 from lap.language_action import reference
+from lap.language_action.config import LanguageActionConfig
 from lap.language_action.geometry import (
     FLIP_X,
     euler_to_matrix,

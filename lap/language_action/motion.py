@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lap.config import LanguageActionConfig
+from lap.language_action.config import LanguageActionConfig
 from lap.language_action.geometry import (
     CHUNK,
     FLIP_X,

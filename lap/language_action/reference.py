@@ -15,7 +15,7 @@ The differences from `exact` (docs/language_actions.md section 9; shared referen
 - flow chunks: from the measured poses (the reference has no commanded targets), and for LIBERO the
   dataset's own per-step OSC delta actions, zero-padded (OWN_DELTA_ACTIONS);
 - DROID: windows and chunks on the whole episode, frames filtered by the keep ranges afterwards
-  (lap/data/standardize.py, lap/data/samples.py read `keep_steps_after_windows`).
+  (lap/data/readers/standardize.py, lap/data/shards/samples.py read `keep_steps_after_windows`).
 
 Legend: T steps, N rows, H horizon.
 """

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.fft
 from tokenizers import Tokenizer, models, trainers
 
-from lap.config import LanguageActionConfig
+from lap.language_action.config import LanguageActionConfig
 from lap.language_action.geometry import validate_finite
 from lap.language_action.prompt import build_prompt, clean_instruction
 from lap.language_action.text import parse_motion

@@ -27,7 +27,7 @@ import re
 
 import numpy as np
 
-from lap.config import LanguageActionConfig
+from lap.language_action.config import LanguageActionConfig
 from lap.language_action.geometry import CHUNK, component_major, validate_finite, validate_rotation
 from lap.language_action.motion import motion_vector
 

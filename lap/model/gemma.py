@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lap.config import DecoderConfig
+from lap.model.config import DecoderConfig
 
 NORM_EPS = 1e-6
 

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from lap.config import ModelConfig
-from lap.model.presets import PUBLISHED_VLM_PARAMS
+from lap.model.config import PUBLISHED_VLM_PARAMS, ModelConfig
 from lap.model.vla import build_model
 
 _ROWS = (

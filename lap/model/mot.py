@@ -21,8 +21,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from lap.config import ModelConfig
 from lap.model.attention import attend
+from lap.model.config import ModelConfig
 from lap.model.gemma import DecoderBlock
 from lap.model.masks import Tokens
 

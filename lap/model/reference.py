@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lap.config import DecoderConfig, ModelConfig, VisionConfig
+from lap.model.config import DecoderConfig, ModelConfig, VisionConfig
 
 LeafPath = tuple[str, ...]
 """A leaf's path inside the stored tree, without the leading "params" and the trailing "value"."""
@@ -158,7 +158,7 @@ def infer_config(shapes: Mapping[LeafPath, tuple[int, ...]], *, action_horizon: 
         **fields,
     }
     cfg = ModelConfig.model_validate(data)
-    from lap.model.presets import get_preset
+    from lap.model.config import get_preset
 
     lap_3b = get_preset("lap-3b")
     architecture = ("family", "vocab_size", "vlm", "expert", "vision", "action_dim")

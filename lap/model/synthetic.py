@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from lap.config import ModelConfig
+from lap.model.config import ModelConfig
 from lap.types import STATE_DIM, Batch
 
 BOS, EOS, PAD = 2, 1, 0

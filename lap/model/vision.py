@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lap.config import VisionConfig
+from lap.model.config import VisionConfig
 from lap.model.gemma import RMSNorm
 
 LAYER_NORM_EPS = 1e-6

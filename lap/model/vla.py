@@ -25,14 +25,13 @@ import logging
 import torch
 from torch import Tensor, nn
 
-from lap.config import ModelConfig
 from lap.model import masks, sizes
 from lap.model.attention import prepare_mask
+from lap.model.config import ModelConfig, derive, get_preset
 from lap.model.flow import ActionHead, interpolate, sample_time
 from lap.model.gemma import AdaRMSNorm, RMSNorm, rope_tables
 from lap.model.losses import TokenClasses, answer_rows, ce_loss, flow_loss, token_metrics
 from lap.model.mot import EXPERT, VLM, JointLayer, PrefixCache, Stream
-from lap.model.presets import get_preset
 from lap.model.vision import Projector, VisionTower
 from lap.types import Batch, Tokenizer
 
@@ -373,7 +372,7 @@ def build_model(
     """The model of a preset name or a ModelConfig, built on `device` ("meta" allocates nothing)."""
     cfg = get_preset(preset) if isinstance(preset, str) else preset
     if variant is not None:
-        cfg = ModelConfig.model_validate({**cfg.model_dump(), "variant": variant})
+        cfg = derive(cfg, variant=variant)
     with torch.device(device):
         model = LapModel(cfg)
     if tokenizer is not None:

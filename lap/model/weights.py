@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from lap.config import DecoderConfig, ModelConfig, VisionConfig
+from lap.model.config import DecoderConfig, ModelConfig, VisionConfig
 
 log = logging.getLogger(__name__)
 

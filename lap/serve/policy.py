@@ -1,7 +1,7 @@
 """Policies the server can serve: the `Policy` protocol and the LAP policy over a LapModel.
 
 The LAP policy turns a request into a Batch through the training data path: images resized with
-padding and JPEG-coded as the shards store them (lap.data.samples), the prompt with the state tokens of
+padding and JPEG-coded as the shards store them (lap.data.shards.samples), the prompt with the state tokens of
 the normalized state (lap.language_action), and the loader's Collator (lap.data.loader) for tokens and
 views; a request is one LASample, as a shard row is. The model samples a normalized chunk with the
 prefix encoded once into a read-only key/value cache (LapModel.sample_actions(use_cache=True)); the
@@ -17,14 +17,15 @@ import dataclasses
 import logging
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from lap.config import LanguageActionConfig, SafetyConfig, ServeConfig
-from lap.data.loader import Collator
-from lap.data.samples import encode_jpeg, resize_with_pad
+from lap.data.collate import Collator
+from lap.data.rows import encode_jpeg, resize_with_pad
 from lap.language_action import (
     LapText,
     NormStats,
@@ -176,6 +177,38 @@ class LapPolicy:
             Vla0Digits(horizon=mc.action_horizon, dim=mc.action_dim, convention=self.lang.convention) if vla0 else None
         )
         self._noise_gen = torch.Generator().manual_seed(cfg.seed)
+
+    @classmethod
+    def from_checkpoint(
+        cls, checkpoint: str | Path, cfg: ServeConfig, *, params_lang: LanguageActionConfig | None = None
+    ) -> LapPolicy:
+        """The policy of a training checkpoint directory (lap.train.checkpoint.load_policy: weights, tokenizer,
+        statistics, config), prepared for cfg.device / compute_dtype / compile.
+
+        The language_action settings are the checkpoint's, the ones its shards were written with; `params_lang`,
+        a params file's section, is refused when it sets any of them to another value
+        (lap.train.checkpoint.checkpoint_language_action), before the weights are read."""
+        from lap.train.checkpoint import checkpoint_language_action, load_policy, read_config
+
+        checkpoint_language_action(read_config(checkpoint), params_lang, what=f"serving {checkpoint}")
+        device = resolve_device(cfg.device)
+        loaded = load_policy(checkpoint, use_ema=cfg.use_ema, device=str(device))
+        loaded = dataclasses.replace(loaded, model=prepare_model(loaded.model, cfg))
+        mc = loaded.model.config
+        log.info("loaded %s (%s, %s) from %s: %s weights of step %d", mc.preset, mc.variant, device, checkpoint,
+                 loaded.weights["weights"], loaded.step)  # fmt: skip
+        # The metadata says which weights answer: EMA (whether asked for and present) or raw, of which step.
+        return cls.from_loaded(loaded, cfg, info={"checkpoint": str(checkpoint), "ema": loaded.uses_ema})
+
+    @classmethod
+    def from_loaded(cls, loaded: Any, cfg: ServeConfig, *, info: Mapping[str, Any] | None = None) -> LapPolicy:
+        """A loaded checkpoint (lap.train.checkpoint.LoadedPolicy) with its own language_action settings, chunk
+        format (`lap convert` tags LAP-3B-Libero per_step_delta) and weights record; its model as it is."""
+        return cls(
+            loaded.model, loaded.tokenizer, loaded.norm_stats, cfg=cfg, lang=loaded.config.language_action,
+            info={**(info or {}), "weights": loaded.weights},
+            action_chunk=loaded.config.tags.get("action_chunk", "cumulative"),
+        )  # fmt: skip
 
     @property
     def metadata(self) -> dict[str, Any]:

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from lap.config import ClosedLoopConfig
 from lap.data.video import VideoEncoder
+from lap.sim.config import ClosedLoopConfig
 from lap.sim.embodiments import Embodiment
 from lap.sim.env import Observation, SimEnv, chunk_targets, command_vector
 from lap.sim.policies import Policy, ScriptedPolicy

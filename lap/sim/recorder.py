@@ -33,19 +33,22 @@ import mujoco
 import numpy as np
 import robosuite
 
-from lap.data.lerobot import FeatureSpec, LeRobotWriter
-from lap.language_action.geometry import axis_angle_to_matrix, matrix_to_quat
+from lap.data.readers.lerobot import FeatureSpec
+from lap.data.writers.lerobot import LeRobotWriter
+from lap.language_action.geometry import matrix_to_quat
 from lap.sim.closed_loop import rollout
+from lap.sim.config import DemoNoiseConfig
 from lap.sim.embodiments import Embodiment
 from lap.sim.env import Observation, SimEnv
+from lap.sim.noise import perturbation
 from lap.sim.policies import ScriptedPolicy
 from lap.sim.tasks import Task
 
 logger = logging.getLogger(__name__)
 
 SIDE_META = "meta/lap.json"
-INSTRUCTION_STREAM, NOISE_STREAM = 3, 4
-"""Streams of an episode seed: its instruction paraphrase, its demonstrator noise (env.py 0-1, policies.py 2)."""
+INSTRUCTION_STREAM = 3
+"""Stream of an episode seed for its instruction paraphrase (env.py 0-1, policies.py 2, noise.py 4)."""
 EXPERT_HORIZON, EXPERT_ACTIONS_PER_QUERY = 16, 8
 """The expert is queried like a model would be: 16-step chunks, 8 executed (the reference's DROID client)."""
 ACTION_DOC = (
@@ -88,42 +91,6 @@ def features(image_size: int, num_joints: int) -> dict[str, FeatureSpec]:
     }
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class DemoNoise:
-    """Demonstrator noise (DART, Laskey et al. 2017): the target sent at each step is the expert's plus a smooth
-    random offset, while the recorded action stays the expert's own target. The episode then visits states a
-    little off the expert's path, labelled with the way back, so a policy learns to recover from its own drift.
-
-    The offset is an Ornstein-Uhlenbeck process per axis: stationary std `translation_m` (position) and
-    `rotation_deg` (a rotation vector, applied in the gripper frame), correlation time `correlation_s`."""
-
-    translation_m: float = 0.0
-    rotation_deg: float = 0.0
-    correlation_s: float = 0.5
-
-    @property
-    def enabled(self) -> bool:
-        return self.translation_m > 0 or self.rotation_deg > 0
-
-    def process(self, seed: int, fps: float, num_steps: int) -> Any:
-        """perturb(step, pos, rot) for lap.sim.closed_loop.rollout, drawn from the episode seed."""
-        rng = np.random.default_rng((seed, NOISE_STREAM))
-        keep = math.exp(-1.0 / (fps * self.correlation_s))
-        white = rng.standard_normal((num_steps, 6)) * math.sqrt(1 - keep**2)
-        offsets = np.zeros((num_steps, 6))
-        offsets[0] = rng.standard_normal(6)
-        for t in range(1, num_steps):
-            offsets[t] = keep * offsets[t - 1] + white[t]
-        offsets[:, :3] *= self.translation_m
-        offsets[:, 3:] *= math.radians(self.rotation_deg)
-
-        def perturb(step: int, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            offset = offsets[min(step, num_steps - 1)]
-            return pos + offset[:3], rot @ axis_angle_to_matrix(offset[3:])
-
-        return perturb
-
-
 def episode_seed(seed: int, embodiment: str, task: str, attempt: int) -> int:
     """Stable (not Python's salted hash) seed of one attempt, < 2**31."""
     text = f"{seed}/{embodiment}/{task}/{attempt}".encode()
@@ -131,7 +98,7 @@ def episode_seed(seed: int, embodiment: str, task: str, attempt: int) -> int:
 
 
 def record_episode(
-    env: SimEnv, seed: int, *, time_limit_s: float | None = None, noise: DemoNoise | None = None
+    env: SimEnv, seed: int, *, time_limit_s: float | None = None, noise: DemoNoiseConfig | None = None
 ) -> tuple[dict[str, np.ndarray], str, bool]:
     """One scripted episode from `seed`: (frames for LeRobotWriter.add_episode, instruction, success).
 
@@ -157,7 +124,7 @@ def record_episode(
     expert = ScriptedPolicy(horizon=EXPERT_HORIZON)
     limit = time_limit_s if time_limit_s is not None else env.task.time_limit_s
     max_steps = round(limit * env.fps)
-    perturb = noise.process(seed, env.fps, max_steps) if noise is not None and noise.enabled else None
+    perturb = perturbation(noise, seed, env.fps, max_steps) if noise is not None and noise.enabled else None
     success, _ = rollout(
         env,
         expert,
@@ -179,7 +146,7 @@ def _numpy_dtype(spec: FeatureSpec) -> str:
 
 
 def side_meta(
-    env: SimEnv, *, held_out: bool, seed: int, episode_seeds: list[int], noise: DemoNoise | None = None
+    env: SimEnv, *, held_out: bool, seed: int, episode_seeds: list[int], noise: DemoNoiseConfig | None = None
 ) -> dict[str, Any]:
     e = env.embodiment
     return {
@@ -195,7 +162,7 @@ def side_meta(
         "gripper": e.gripper.model,
         "instructions": list(env.task.instructions),
         "action": ACTION_DOC,
-        "demo_noise": dataclasses.asdict(noise or DemoNoise()),
+        "demo_noise": (noise or DemoNoiseConfig()).model_dump(),
         "versions": {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__},
     }
 
@@ -211,7 +178,7 @@ def record_block(
     fps: int = 10,
     seed: int = 0,
     max_failure_rate: float = 0.2,
-    noise: DemoNoise | None = None,
+    noise: DemoNoiseConfig | None = None,
 ) -> BlockStats:
     """Record `num_episodes` successful demonstrations into a new dataset at `root` (replaced if present).
 

@@ -3,6 +3,7 @@
 Modules: job (the resolved run description), data (shards -> batches), step (one optimizer step),
 optim (AdamW, schedule, EMA), parallel (runtime, DDP / FSDP2, collectives), validation, metrics,
 checkpoint (layout and `load_policy`), session (local or Ray checkpoint publication), loop, launcher
-(local / Ray TorchTrainer), driver (MLflow run, fit, manifest), finetune_data, sweep.
+(local / Ray TorchTrainer), driver (MLflow run, fit, manifest), sweep. The fine-tuning shards are
+lap/data/shards/finetune.py's.
 docs/training.md describes them.
 """

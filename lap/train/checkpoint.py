@@ -302,17 +302,24 @@ def read_config(ckpt_dir: str | Path) -> TrainJob:
         raise ValueError(f"{path}: not a valid checkpoint config: {exc}") from None
 
 
-def checkpoint_convention(job: TrainJob, params_lang: LanguageActionConfig | None, *, what: str) -> str:
-    """The checkpoint's language_action.convention, which serving, evaluation and fine-tuning follow.
+def checkpoint_language_action(
+    job: TrainJob, params_lang: LanguageActionConfig | None, *, what: str
+) -> LanguageActionConfig:
+    """The checkpoint's language_action section (its convention, text format, state tokens), which serving,
+    evaluation and fine-tuning follow: the settings its shards were written with and its training read.
 
-    A params file that sets `language_action.convention` to the other one is refused (ValueError): its
-    texts, chunks and statistics would not be the ones the checkpoint was trained on. Leaving the key out
-    takes the checkpoint's."""
-    ckpt = job.language_action.convention
-    if params_lang is not None and "convention" in params_lang.model_fields_set and params_lang.convention != ckpt:
+    A params file that sets any of its keys to another value is refused (ValueError naming both values): the
+    texts would be decoded and the prompts built with settings the model never saw. Keys the params file leaves
+    out take the checkpoint's."""
+    ckpt = job.language_action
+    if params_lang is None:
+        return ckpt
+    wrong = ckpt.disagreements(params_lang, only_set=True)
+    if wrong:
         raise ValueError(
-            f"{what}: the checkpoint was trained with language_action.convention {ckpt!r}, but the params file sets "
-            f"{params_lang.convention!r}; set it to {ckpt!r} or leave it out (the checkpoint's is then used)"
+            f"{what}: the checkpoint was trained with language_action {'; '.join(wrong)} in the params file; set "
+            "the params file's language_action to the checkpoint's, or leave those keys out (the checkpoint's are "
+            "then used)"
         )
     return ckpt
 

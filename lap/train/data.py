@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import LoaderConfig
-from lap.data.loader import Collator, LoaderState, ShardLoader, target_format_for
-from lap.data.shards import load_manifest
+from lap.data.collate import Collator, target_format_for
+from lap.data.loader import LoaderState, ShardLoader
+from lap.data.shard_files import load_manifest
 from lap.language_action import FastTokens, TargetFormat
-from lap.train.job import TrainJob
+from lap.train.job import TrainJob, load_text_tokenizer, tokenizer_dir
 from lap.train.parallel import Runtime
 from lap.types import Batch, Tokenizer
 
@@ -37,23 +38,6 @@ class Assets:
     @property
     def fast_tokenizer(self) -> FastTokens | None:
         return self.target_format if isinstance(self.target_format, FastTokens) else None
-
-
-def tokenizer_dir(job_or_shards: TrainJob | Path, explicit: str | None = None) -> Path:
-    """train.tokenizer_dir, else <shards_dir>/tokenizers/text."""
-    if isinstance(job_or_shards, TrainJob):
-        explicit, shards = job_or_shards.train.tokenizer_dir, Path(job_or_shards.train.shards_dir)
-    else:
-        shards = job_or_shards
-    return Path(explicit) if explicit else shards / "tokenizers" / "text"
-
-
-def load_text_tokenizer(directory: Path) -> Tokenizer:
-    from lap.model.tokenizer import load_tokenizer
-
-    if not directory.is_dir():
-        raise ValueError(f"{directory}: no text tokenizer (the shards stage writes tokenizers/text)")
-    return load_tokenizer(directory)
 
 
 def load_assets(job: TrainJob) -> Assets:

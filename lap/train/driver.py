@@ -18,7 +18,8 @@ from typing import Any
 
 from lap import tracking
 from lap.config import ModelConfig, Params, TrainConfig
-from lap.data.blocks import atomic_write_json
+from lap.files import atomic_write_json
+from lap.model.config import derive
 from lap.train import launcher
 from lap.train.job import TrainJob, make_job, model_for_method
 
@@ -29,7 +30,7 @@ def pretrain_model(params: Params, method: str, preset: str | None = None) -> Mo
     """The model section with `preset`, the method's variant and its pretrain.model_overrides."""
     model = params.model
     if preset is not None and preset != model.preset:
-        model = ModelConfig.model_validate({**model.model_dump(mode="json"), "preset": preset})
+        model = derive(model, preset=preset)
     return model_for_method(model, method, params.pretrain.model_overrides.get(method))
 
 
@@ -129,7 +130,7 @@ def training_metrics(manifest: dict[str, Any]) -> dict[str, float | int]:
 
 
 def _dataset(shards_dir: Path) -> str:
-    from lap.data.shards import load_manifest
+    from lap.data.shard_files import load_manifest
 
     manifest = load_manifest(shards_dir)
     if "finetune" in manifest:
@@ -142,37 +143,3 @@ def _num_parameters(job: TrainJob) -> int:
     from lap.model.vla import build_model
 
     return build_model(job.model, device="meta").num_parameters()
-
-
-# -- the entry points' shared command line ---------------------------------------------------------------
-
-
-def add_common_args(parser: Any) -> None:
-    """--params, --set, --executor, --base-dir (argparse)."""
-    parser.add_argument("--params", default="params.yaml", help="params file")
-    parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
-        help="override a params value (YAML), e.g. pretrain.num_steps=50; repeatable",
-    )  # fmt: skip
-    parser.add_argument("--executor", choices=["ray", "local"], default=None, help="override <stage>.executor")
-    parser.add_argument(
-        "--base-dir", type=Path, default=None,
-        help="directory relative paths are resolved against (default: the working directory; under "
-        "`ray job submit --working-dir .` pass the repository's absolute path)",
-    )  # fmt: skip
-
-
-def load_params(args: Any, section: str) -> tuple[Params, Path]:
-    """params.yaml with --set and --executor applied (to `section`), and the base directory."""
-    from lap.config import apply_overrides
-    from lap.config import load_params as read
-
-    params = read(args.params)
-    overrides = list(args.overrides) + ([f"{section}.executor={args.executor}"] if args.executor else [])
-    if overrides:
-        params = apply_overrides(params, overrides)
-    return params, (args.base_dir or Path.cwd()).resolve()
-
-
-def setup_logging() -> None:
-    logging.basicConfig(level=logging.INFO, format=launcher.LOG_FORMAT)

@@ -25,6 +25,9 @@ from lap.config import (
     TrackingConfig,
     TrainConfig,
 )
+from lap.files import absolute
+from lap.model.config import derive
+from lap.types import Tokenizer
 
 JOB_FORMAT = "lap.train-job/1"
 
@@ -70,14 +73,6 @@ def base_train_config(cfg: TrainConfig) -> TrainConfig:
     return TrainConfig.model_validate(cfg.model_dump(mode="json", include=set(TrainConfig.model_fields)))
 
 
-def absolute(path: str, base: Path) -> str:
-    """`path` made absolute against `base` (URIs such as s3://... are kept)."""
-    if "://" in path:
-        return path
-    p = Path(path).expanduser()
-    return str(p if p.is_absolute() else (base / p).resolve())
-
-
 def resolve_paths(cfg: TrainConfig, base: Path) -> TrainConfig:
     """shards_dir, tokenizer_dir, storage_path and the fault marker as absolute paths."""
     ray = cfg.ray.model_copy(update={"storage_path": absolute(cfg.ray.storage_path, base)})
@@ -92,10 +87,7 @@ def resolve_paths(cfg: TrainConfig, base: Path) -> TrainConfig:
 
 def model_for_method(model: ModelConfig, method: str, overrides: dict[str, Any] | None = None) -> ModelConfig:
     """The model section with the method's variant and its overrides (nested keys merge)."""
-    from lap.config import _deep_merge
-
-    raw = _deep_merge(model.model_dump(mode="json"), dict(overrides or {}))
-    return ModelConfig.model_validate({**raw, "variant": method})
+    return derive(model, **{**(overrides or {}), "variant": method})
 
 
 def match_vocab(model: ModelConfig, vocab_size: int, *, allowed: bool, source: str) -> ModelConfig:
@@ -107,19 +99,47 @@ def match_vocab(model: ModelConfig, vocab_size: int, *, allowed: bool, source: s
             f"model.vocab_size {model.vocab_size} != {vocab_size} of the tokenizer at {source} "
             "(set train.match_tokenizer_vocab: true for a preset that learns its embedding)"
         )
-    return ModelConfig.model_validate({**model.model_dump(mode="json"), "vocab_size": vocab_size})
+    return derive(model, vocab_size=vocab_size)
 
 
-def _check_shards_convention(manifest: Path, convention: str) -> None:
+def tokenizer_dir(job_or_shards: TrainJob | Path, explicit: str | None = None) -> Path:
+    """train.tokenizer_dir, else <shards_dir>/tokenizers/text."""
+    if isinstance(job_or_shards, TrainJob):
+        explicit, shards = job_or_shards.train.tokenizer_dir, Path(job_or_shards.train.shards_dir)
+    else:
+        shards = job_or_shards
+    return Path(explicit) if explicit else shards / "tokenizers" / "text"
+
+
+def load_text_tokenizer(directory: Path) -> Tokenizer:
+    from lap.model.tokenizer import load_tokenizer
+
+    if not directory.is_dir():
+        raise ValueError(f"{directory}: no text tokenizer (the shards stage writes tokenizers/text)")
+    return load_tokenizer(directory)
+
+
+def shards_language_action(manifest: Path, given: LanguageActionConfig, *, what: str) -> LanguageActionConfig:
+    """The language_action settings the shards at `manifest` were written with (its params.language_action),
+    which training reads its texts, state tokens and targets with. `given` (the params file's, or a checkpoint's
+    when fine-tuning) must agree on every key: ValueError naming both values otherwise. A manifest without the
+    section (older shards) is checked on the convention it records; no manifest: `given`."""
     if not manifest.is_file():
-        return
+        return given
     doc = json.loads(manifest.read_text())
-    built = doc.get("language_action_convention") or doc.get("params", {}).get("language_action", {}).get("convention")
-    if (built or "exact") != convention:
+    section = doc.get("params", {}).get("language_action")
+    if section is None:
+        built = doc.get("language_action_convention") or "exact"
+        recorded = given.model_copy(update={"convention": built})
+    else:
+        recorded = LanguageActionConfig.model_validate(section)
+    wrong = recorded.disagreements(given, only_set=False)
+    if wrong:
         raise ValueError(
-            f"{manifest}: shards of language_action.convention {built or 'exact'!r}, but this run uses {convention!r}; "
-            "rebuild the shards (stats and shards stages) with the run's convention"
+            f"{manifest}: the shards were written with language_action {'; '.join(wrong)} in {what}; rebuild "
+            "the shards (stats and shards stages) with these settings, or train with the shards' own"
         )
+    return recorded
 
 
 def fingerprint(*parts: Any) -> str:
@@ -143,8 +163,9 @@ def make_job(
 ) -> TrainJob:
     """The resolved job of a run (driver side): paths absolute, vocabulary matched, tracking URI fixed.
 
-    `language_action` defaults to params'; fine-tuning passes the checkpoint's convention. The shards must
-    have been built with the same language_action.convention (ValueError otherwise).
+    The run's language_action is the one its shards were written with (their manifest); `language_action`
+    (default: params') must agree with it on every key (shards_language_action). Fine-tuning passes the
+    pre-trained checkpoint's.
 
     `model` already carries the method's variant and overrides. Without run_key the key is
     `<stage>-<method>-<preset>-<fingerprint>` of the whole configuration and the shards manifest:
@@ -152,7 +173,6 @@ def make_job(
     starts a new one.
     """
     from lap.tracking import resolve_tracking_uri
-    from lap.train.data import load_text_tokenizer, tokenizer_dir
 
     base = base_dir.resolve()
     train = resolve_paths(base_train_config(train), base)
@@ -163,8 +183,9 @@ def make_job(
     if tracking.enabled:
         tracking = tracking.model_copy(update={"store_dir": absolute(tracking.store_dir, base)})
         tracking = tracking.model_copy(update={"uri": resolve_tracking_uri(tracking, base)})
-    lang = language_action or params.language_action
-    _check_shards_convention(Path(train.shards_dir) / "manifest.json", lang.convention)
+    given = language_action or params.language_action
+    what = "the pre-trained checkpoint" if language_action is not None else "the params file"
+    lang = shards_language_action(Path(train.shards_dir) / "manifest.json", given, what=what)
     if run_key is None:
         manifest = Path(train.shards_dir) / "manifest.json"
         data_id = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else "no-manifest"

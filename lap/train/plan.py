@@ -44,8 +44,8 @@ import torch
 from torch import nn
 
 from lap.config import EmaConfig, ModelConfig, OptimConfig, ParallelConfig
+from lap.model.config import derive, get_preset
 from lap.model.losses import answer_rows
-from lap.model.presets import get_preset
 from lap.model.synthetic import BOS, EOS, PAD
 from lap.model.vla import LapModel, build_model
 from lap.train import parallel
@@ -105,7 +105,7 @@ class StepSpec:
     @property
     def model(self) -> ModelConfig:
         cfg = get_preset(self.preset)
-        return ModelConfig.model_validate({**cfg.model_dump(), "variant": self.variant, "compute_dtype": self.dtype})
+        return derive(cfg, variant=self.variant, compute_dtype=self.dtype)
 
     @property
     def num_text_tokens(self) -> int:

@@ -25,7 +25,7 @@ from typing import Any
 
 from lap import tracking
 from lap.config import Params, SweepGridConfig, apply_overrides
-from lap.data.blocks import atomic_write_json
+from lap.files import atomic_write_json
 from lap.train import driver
 from lap.train.job import TrainJob, fingerprint
 

@@ -13,7 +13,7 @@ import logging
 import pytest
 import torch
 
-from tests.integration.test_eval_oracle import build_sim_shards
+from tests.helpers.sim import build_sim_shards
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 pytest.importorskip("mujoco")
@@ -74,7 +74,7 @@ def test_a_policy_trained_on_a_few_demonstrations_succeeds_from_their_seeds(trai
     params, checkpoint, sim_dir = trained
     cl = params.evaluate.closed_loop
     loaded = load_policy(checkpoint, use_ema=True)
-    policy = chunk_policy(loaded, cl, loaded.config.language_action, "lap")
+    policy = chunk_policy(loaded, cl, None, "lap")
     task = get_task("lift")
     episodes = recorded_episodes(sim_dir, "panda", "lift")
     assert len(episodes) == EPISODES

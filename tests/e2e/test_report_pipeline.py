@@ -18,8 +18,8 @@ import pytest
 import yaml
 
 from lap.eval import browser
-from lap.ops import mlflow_server
-from tests.unit import shard_fixtures
+from lap.services import mlflow_server
+from tests.helpers import shards as shard_fixtures
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 

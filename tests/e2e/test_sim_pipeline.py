@@ -44,8 +44,8 @@ def _check_manifest(out_dir) -> dict:
 
 
 def test_stage_writes_datasets_the_readers_take(tmp_path):
-    from lap.data.sources import iter_lerobot
-    from lap.data.standardize import standardize_episode
+    from lap.data.readers.sources import iter_lerobot
+    from lap.data.readers.standardize import standardize_episode
     from lap.data.table import get_entry
     from pipelines import sim as stage
 
@@ -71,7 +71,7 @@ def test_stage_writes_datasets_the_readers_take(tmp_path):
 @pytest.mark.slow
 @pytest.mark.ray
 def test_stage_on_ray_is_deterministic(tmp_path):
-    from lap.data.lerobot import LeRobotDataset
+    from lap.data.readers.lerobot import LeRobotDataset
     from pipelines import sim as stage
 
     assert stage.main(["--params", _params(tmp_path, "ray")]) == 0

@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from lap.data.synthetic_sources import write_sim_like_dataset
-from tests.unit.layout_fixtures import write_arm6_dataset
-from tests.unit.shard_fixtures import cached_build
+from lap.data.writers.synthetic import write_sim_like_dataset
+from tests.helpers.layouts import write_arm6_dataset
+from tests.helpers.shards import cached_build
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 pytest.importorskip("mujoco")

@@ -14,9 +14,9 @@ from lap.eval.closed_loop import ClosedLoopResult, run_closed_loop
 from lap.eval.intervals import clopper_pearson, randomization, umau_interval
 from lap.language_action import NormStats
 from lap.model import build_model, load_tokenizer
-from tests.unit import shard_fixtures
+from tests.helpers import shards as shard_fixtures
 
-pytestmark = pytest.mark.sim
+pytestmark = [pytest.mark.sim, pytest.mark.usefixtures("one_thread")]
 
 CFG = ClosedLoopEvalConfig(
     seen_embodiments=("panda",),
@@ -43,14 +43,6 @@ def bundles(tmp_path_factory) -> dict[str, Bundle]:
     norm = NormStats.load(shards / "stats" / "global.json")
     torch.manual_seed(0)
     return {v: Bundle(build_model("tiny", "cpu", variant=v, tokenizer=tok), tok, norm) for v in ("lap", "pi0")}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_every_method_meets_the_same_trials_and_gets_intervals(bundles, tmp_path) -> None:

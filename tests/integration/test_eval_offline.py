@@ -10,31 +10,18 @@ import pytest
 import torch
 
 from lap.config import LanguageActionConfig, OfflineEvalConfig
-from lap.data.loader import FAST_OFFSET
+from lap.data.collate import FAST_OFFSET
 from lap.eval.offline import Embeddings, evaluate_offline, read_split
 from lap.language_action import FastTokens, NormStats
 from lap.model import load_tokenizer
-from lap.model.presets import get_preset
+from lap.model.config import get_preset
 from lap.model.vla import LapModel
 from lap.types import Batch
-from tests.unit import shard_fixtures
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 LANG = LanguageActionConfig()
 CFG = OfflineEvalConfig(max_samples_per_split=40, batch_size=16, flow_steps=2, decode_samples=6, tsne_samples=8)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory) -> Any:
-    _, out, _ = shard_fixtures.cached_build(tmp_path_factory)
-    return out / "shards"
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny matmuls: more threads only contend on a busy 2-core machine
-    yield
-    torch.set_num_threads(threads)
 
 
 @dataclasses.dataclass

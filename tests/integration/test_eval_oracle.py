@@ -8,46 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lap.config import ClosedLoopConfig, DataConfig, LanguageActionConfig, ShardsConfig, SimConfig, StatsConfig
+from lap.config import ClosedLoopConfig
+from tests.helpers.sim import build_sim_shards
 
 pytestmark = pytest.mark.sim
 
 MIN_RATE = 0.95
 """The oracle's criterion: at least this share of the replayed episodes succeed."""
-
-
-def build_sim_shards(
-    root,
-    *,
-    training,
-    held_out,
-    tasks=("lift",),
-    training_episodes=3,
-    held_out_episodes=2,
-    demo_noise=None,
-    executor="local",
-    val_fraction=0.025,
-):
-    """Record simulator demonstrations and build their stats and shards with the stages' own functions."""
-    from pipelines import shards, sim, stats
-
-    sim.run(SimConfig(
-        out_dir=str(root / "sim"), training_embodiments=training, held_out_embodiments=held_out, tasks=tasks,
-        training_episodes=training_episodes, held_out_episodes=held_out_episodes, executor=executor, progress=False,
-        demo_noise=demo_noise or {},
-    ))  # fmt: skip
-    data = DataConfig(
-        mixture="sim",
-        mixtures={"sim": [{"name": "sim", "path": str(root / "sim"), "entry": "sim"}]},
-        val_fraction=val_fraction,
-    )
-    stats.run(data, StatsConfig(out_dir=str(root / "stats"), executor="local", progress=False))
-    shards.run(
-        data,
-        ShardsConfig(out_dir=str(root / "shards"), stats_dir=str(root / "stats"), executor="local", progress=False),
-        LanguageActionConfig(),
-    )
-    return root / "shards", root / "sim"
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +53,7 @@ def test_the_oracle_fails_when_one_sign_of_the_chain_is_flipped(recorded, monkey
 
 def test_recorded_chunks_describe_the_commanded_targets(recorded):
     """Why the replay works: chunk k executed from the measured pose is the command the expert sent at t+k."""
-    from lap.data.lerobot import LeRobotDataset
+    from lap.data.readers.lerobot import LeRobotDataset
     from lap.eval.oracle import load_chunks
     from lap.language_action import NormStats, unnormalize
     from lap.language_action.geometry import axis_angle_to_matrix, euler_to_matrix, quat_to_matrix

@@ -10,18 +10,11 @@ import numpy as np
 import pytest
 
 from lap.config import ClosedLoopConfig, ClosedLoopEvalConfig, EvaluateConfig, OfflineEvalConfig
-from lap.data.samples import row_to_sample
+from lap.data.rows import row_to_sample
 from lap.data.shard_files import iter_rows, load_manifest
 from lap.eval.metrics import chunk_errors
 from lap.eval.offline import evaluate_constant_chunk, mean_training_chunk, read_split
 from lap.language_action import NormStats
-from tests.unit import shard_fixtures
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    _, out, _ = shard_fixtures.cached_build(tmp_path_factory)
-    return out / "shards"
 
 
 def test_the_mean_chunk_is_the_train_splits_mean_and_is_scored_like_a_model(shards):

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from lap.data.entry import DatasetEntry, GripperSpec, KinematicsSpec
-from lap.data.lerobot import LeRobotDataset
-from lap.data.sources import lerobot_raw
-from lap.data.standardize import standardize_episode
+from lap.data.readers.lerobot import LeRobotDataset
+from lap.data.readers.sources import lerobot_raw
+from lap.data.readers.standardize import standardize_episode
 from lap.language_action.geometry import quat_to_matrix
 from lap.sim.embodiments import get_embodiment
 from lap.sim.tasks import get_task
@@ -91,7 +91,7 @@ def test_forward_kinematics_recovers_the_recorded_poses(recordings, arm):
 
 @pytest.mark.parametrize("arm", ["panda", "ur5e"])
 def test_composed_model_is_the_simulators_kinematics(recordings, arm):
-    from lap.data.kinematics import chain_for
+    from lap.data.readers.kinematics import chain_for
     from lap.sim.env import SimEnv
 
     _, model = recordings[arm]

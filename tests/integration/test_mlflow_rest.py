@@ -8,23 +8,17 @@ from __future__ import annotations
 import json
 import urllib.parse
 import urllib.request
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
 from lap.config import dump_params
-from lap.ops import mlflow_server
 from pipelines import finetune, pretrain
-from tests.unit.test_train_support import built_shards, make_params, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import built_shards, make_params
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 METHODS = ("lap", "pi05_fast", "pi0")
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[mlflow_server.MlflowServer]:
-    with mlflow_server.start_server(tmp_path_factory.mktemp("mlflow"), timeout_s=180) as srv:
-        yield srv
 
 
 def _get(url: str, path: str, **query: str) -> dict[str, Any]:
@@ -50,10 +44,10 @@ def _flat(run: dict[str, Any], part: str) -> dict[str, str]:
     return {item["key"]: item["value"] for item in run["data"].get(part, [])}
 
 
-def test_pipeline_runs_are_in_mlflow_with_their_params_and_metrics(tmp_path_factory, server):
+def test_pipeline_runs_are_in_mlflow_with_their_params_and_metrics(tmp_path_factory, tracking_server):
     root = tmp_path_factory.mktemp("rest")
     shards = built_shards(tmp_path_factory)
-    params = make_params(root, shards, tracking_uri=server.url, pretrain={"val_every": 4})
+    params = make_params(root, shards, tracking_uri=tracking_server.url, pretrain={"val_every": 4})
     params_file = root / "params.yaml"
     params_file.write_text(dump_params(params))
     base = ["--params", str(params_file), "--base-dir", str(root)]
@@ -62,7 +56,7 @@ def test_pipeline_runs_are_in_mlflow_with_their_params_and_metrics(tmp_path_fact
     assert finetune.main([*base, "--method", "lap", "--episodes", "2"]) == 0
     manifests = {m: json.loads((root / "outputs" / "pretrain" / f"{m}-tiny.json").read_text()) for m in METHODS}
 
-    runs = {_flat(r, "tags")["method"]: r for r in _runs(server.url, "lap-pretrain")}
+    runs = {_flat(r, "tags")["method"]: r for r in _runs(tracking_server.url, "lap-pretrain")}
     assert set(runs) == set(METHODS)
     keys = None
     for method, run in runs.items():
@@ -81,10 +75,12 @@ def test_pipeline_runs_are_in_mlflow_with_their_params_and_metrics(tmp_path_fact
         assert set(p) == keys, f"{method}: parameter keys differ from the other methods'"
     ce = {method: float(_flat(run, "metrics")["train/ce_loss"]) for method, run in runs.items()}
     assert ce["lap"] > 0 and ce["pi05_fast"] > 0 and ce["pi0"] == 0  # pi0 has no language loss
-    history = _get(server.url, "metrics/get-history", run_id=manifests["lap"]["mlflow_run_id"], metric_key="train/loss")
+    history = _get(
+        tracking_server.url, "metrics/get-history", run_id=manifests["lap"]["mlflow_run_id"], metric_key="train/loss"
+    )
     assert [h["step"] for h in history["metrics"]] == [1, 2, 3, 4]
 
-    (ft,) = _runs(server.url, "lap-finetune")
+    (ft,) = _runs(tracking_server.url, "lap-finetune")
     p, tags = _flat(ft, "params"), _flat(ft, "tags")
     assert ft["info"]["status"] == "FINISHED" and p["method"] == "lap" and p["stage"] == "finetune"
     assert tags["pretrained_run_key"] == manifests["lap"]["run_key"] and tags["num_episodes"] == "2"

@@ -10,7 +10,6 @@ import sys
 import textwrap
 import urllib.parse
 import urllib.request
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -19,29 +18,23 @@ import yaml
 
 from lap import tracking
 from lap.config import TrackingConfig
-from lap.ops import mlflow_server
+from lap.services import mlflow_server
 
 TAGS = tracking.run_tags(method="lap", preset="tiny", stage="pretrain", dataset="sim")
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[mlflow_server.MlflowServer]:
-    with mlflow_server.start_server(tmp_path_factory.mktemp("mlflow"), timeout_s=120) as srv:
-        yield srv
-
-
 @pytest.fixture
-def cfg(server: mlflow_server.MlflowServer, request: pytest.FixtureRequest) -> TrackingConfig:
+def cfg(tracking_server: mlflow_server.MlflowServer, request: pytest.FixtureRequest) -> TrackingConfig:
     return TrackingConfig(
-        uri=server.url,
+        uri=tracking_server.url,
         experiment_prefix="it-" + request.node.name.replace("_", "-")[:40],
         registered_model="it-policy-" + request.node.name.replace("_", "-")[:40],
         system_metrics_interval_s=0.3,
     )
 
 
-def _rest(server: mlflow_server.MlflowServer, endpoint: str, body: dict | None = None, **query: str) -> dict:
-    url = f"{server.url}/api/2.0/mlflow/{endpoint}"
+def _rest(tracking_server: mlflow_server.MlflowServer, endpoint: str, body: dict | None = None, **query: str) -> dict:
+    url = f"{tracking_server.url}/api/2.0/mlflow/{endpoint}"
     if query:
         url += "?" + urllib.parse.urlencode(query)
     data = json.dumps(body).encode() if body is not None else None
@@ -67,7 +60,7 @@ def _reload(path: Path) -> torch.nn.Module:
     return model
 
 
-def test_run_params_metrics_artifacts_and_registry(server, cfg: TrackingConfig, tmp_path: Path) -> None:
+def test_run_params_metrics_artifacts_and_registry(tracking_server, cfg: TrackingConfig, tmp_path: Path) -> None:
     run_id = tracking.create_run(cfg, tracking.run_name("lap", "tiny", "it1"), TAGS, repo_dir=tmp_path)
     model = _tiny_checkpoint(tmp_path / "ckpt")
     with tracking.Tracker(cfg, run_id) as t:
@@ -99,18 +92,20 @@ def test_run_params_metrics_artifacts_and_registry(server, cfg: TrackingConfig, 
 
     # Through the REST API.
     exp_id = run.info.experiment_id
-    found = _rest(server, "runs/search", {"experiment_ids": [exp_id], "filter": "tags.method = 'lap'"})["runs"]
+    found = _rest(tracking_server, "runs/search", {"experiment_ids": [exp_id], "filter": "tags.method = 'lap'"})["runs"]
     assert [r["info"]["run_id"] for r in found] == [run_id]
     rest_params = {p["key"]: p["value"] for p in found[0]["data"]["params"]}
     rest_metrics = {m["key"]: m["value"] for m in found[0]["data"]["metrics"]}
     rest_tags = {t["key"]: t["value"] for t in found[0]["data"]["tags"]}
     assert rest_params["optim.lr"] == "0.0001" and rest_metrics["loss"] == pytest.approx(1.0)
     assert {rest_tags[k] for k in ("method", "preset", "stage", "dataset")} == {"lap", "tiny", "pretrain", "sim"}
-    steps = _rest(server, "metrics/get-history", run_id=run_id, metric_key="token_acc")["metrics"]
+    steps = _rest(tracking_server, "metrics/get-history", run_id=run_id, metric_key="token_acc")["metrics"]
     assert sorted(int(m["step"]) for m in steps) == [0, 1, 2, 3, 4]
-    listed = _rest(server, "artifacts/list", run_id=run_id, path="config")["files"]
+    listed = _rest(tracking_server, "artifacts/list", run_id=run_id, path="config")["files"]
     assert [f["path"] for f in listed] == ["config/resolved_config.yaml"]
-    alias = _rest(server, "registered-models/alias", name=cfg.registered_model, alias="champion")["model_version"]
+    alias = _rest(tracking_server, "registered-models/alias", name=cfg.registered_model, alias="champion")[
+        "model_version"
+    ]
     assert alias["version"] == version and alias["run_id"] == run_id
     assert {t["key"]: t["value"] for t in alias["tags"]}["validation_status"] == "passed"
 
@@ -145,7 +140,7 @@ def _attempt(cfg: TrackingConfig, run_id: str, first: int, last: int, mode: str)
     return subprocess.run(args, timeout=120).returncode
 
 
-def test_retry_reopens_the_drivers_run(server, cfg: TrackingConfig, tmp_path: Path) -> None:
+def test_retry_reopens_the_drivers_run(tracking_server, cfg: TrackingConfig, tmp_path: Path) -> None:
     cfg = cfg.model_copy(update={"log_system_metrics": False})
     run_id = tracking.create_run(cfg, tracking.run_name("lap", "tiny", "retry"), TAGS, repo_dir=tmp_path)
     client = tracking.make_client(cfg)
@@ -156,7 +151,7 @@ def test_retry_reopens_the_drivers_run(server, cfg: TrackingConfig, tmp_path: Pa
     tracking.set_terminated(cfg, run_id, "FINISHED")
 
     exp_id = client.get_run(run_id).info.experiment_id
-    runs = _rest(server, "runs/search", {"experiment_ids": [exp_id]})["runs"]
+    runs = _rest(tracking_server, "runs/search", {"experiment_ids": [exp_id]})["runs"]
     assert [r["info"]["run_id"] for r in runs] == [run_id], "a retry must not leave a second run"
     assert runs[0]["info"]["status"] == "FINISHED"
     steps = [m.step for m in client.get_metric_history(run_id, "loss")]

@@ -20,8 +20,8 @@ from click.testing import CliRunner
 
 from lap import cli
 from lap.config import RayConfig
-from lap.ops import ray_cluster
-from lap.ops.mlflow_server import free_port
+from lap.services import ray_cluster
+from lap.services.mlflow_server import free_port
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]  # ~80 s: `make test-all`
 

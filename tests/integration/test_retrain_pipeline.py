@@ -18,7 +18,6 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +26,8 @@ import yaml
 from mlflow import MlflowClient
 
 from lap.config import dump_params, validate_params
-from lap.data.synthetic_sources import write_sim_like_dataset
-from lap.ops import mlflow_server
+from lap.data.writers.synthetic import write_sim_like_dataset
+from lap.services import mlflow_server
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
@@ -138,12 +137,6 @@ def run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> subproc
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1200)
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[mlflow_server.MlflowServer]:
-    with mlflow_server.start_server(tmp_path_factory.mktemp("mlflow"), timeout_s=180) as srv:
-        yield srv
-
-
 @pytest.fixture()
 def project(tmp_path: Path) -> tuple[Path, Path]:
     """(project, remote): a git + DVC repo and the directory its fetch stage mirrors."""
@@ -162,10 +155,12 @@ def project(tmp_path: Path) -> tuple[Path, Path]:
     return project, remote
 
 
-def retrain(project: Path, server: mlflow_server.MlflowServer, *, cli: bool = False) -> tuple[int, dict[str, Any]]:
+def retrain(
+    project: Path, tracking_server: mlflow_server.MlflowServer, *, cli: bool = False
+) -> tuple[int, dict[str, Any]]:
     env = os.environ | {
         "PYTHONPATH": str(REPO_ROOT),
-        "MLFLOW_TRACKING_URI": server.url,
+        "MLFLOW_TRACKING_URI": tracking_server.url,
         "PATH": os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]]),
         "DVC_NO_ANALYTICS": "true",
     }
@@ -184,12 +179,12 @@ def seen_mse(decision: dict[str, Any], role: str) -> float:
     return decision["metrics"][role]["offline"]["seen"]["action_mse"]
 
 
-def test_retrain_twice_no_data_then_better_and_worse(project, server) -> None:
+def test_retrain_twice_no_data_then_better_and_worse(project, tracking_server) -> None:
     project, remote = project
-    client = MlflowClient(server.url)
+    client = MlflowClient(tracking_server.url)
 
     # 1. No champion yet: train, register, promote on the absolute thresholds.
-    code, first = retrain(project, server, cli=True)
+    code, first = retrain(project, tracking_server, cli=True)
     assert code == 0 and first["status"] == "promoted" and first["validation_status"] == "passed"
     assert first["compared_to"] is None and first["champion_after"] == "1"
     assert any("no retrain recorded yet" in r for r in first["changes"])
@@ -201,7 +196,7 @@ def test_retrain_twice_no_data_then_better_and_worse(project, server) -> None:
 
     # 2. Nothing new: no training, no new version, exit 0, and the decision says so.
     lock_before = (project / "dvc.lock").read_text()
-    code, idle = retrain(project, server)
+    code, idle = retrain(project, tracking_server)
     assert code == 0 and idle["status"] == "no_new_data" and idle["changes"] == []
     assert "no new or changed data" in idle["reasons"][0]
     assert idle["data_checksum"] == first["data_checksum"]
@@ -213,7 +208,7 @@ def test_retrain_twice_no_data_then_better_and_worse(project, server) -> None:
     # 3. New source data and a challenger trained longer: measured better, promoted.
     add_source(remote, "iiwa", 4)
     set_steps(project, remote, 40)
-    code, better = retrain(project, server)
+    code, better = retrain(project, tracking_server)
     assert any(r.startswith("source checksum") for r in better["changes"]), better["changes"]
     assert any("dvc status stats" in r for r in better["changes"]), better["changes"]
     assert better["data_checksum"] != first["data_checksum"]
@@ -233,7 +228,7 @@ def test_retrain_twice_no_data_then_better_and_worse(project, server) -> None:
     # 4. New source data and a challenger trained briefly: measured worse, rejected; the champion stays.
     add_source(remote, "jaco", 5)
     set_steps(project, remote, 2)
-    code, worse = retrain(project, server)
+    code, worse = retrain(project, tracking_server)
     assert code == 0 and worse["status"] == "rejected" and worse["validation_status"] == "failed"
     assert (worse["challenger"]["version"], worse["compared_to"]) == ("3", "2")
     assert seen_mse(worse, "challenger") > seen_mse(worse, "champion")

@@ -17,18 +17,12 @@ import torch
 
 from lap.config import EmaConfig, LanguageActionConfig, LoaderConfig, TrackingConfig, TrainConfig
 from lap.serve.client import PolicyClient, healthz
-from lap.serve.loading import load_lap_policy
+from lap.serve.policy import LapPolicy
 from lap.serve.request import example_request
 from lap.serve.untrained import example_norm_stats, example_texts
-from tests.integration.serve_fixtures import running, serve_config
+from tests.helpers.serve import running, serve_config
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
 def write_tiny_checkpoint(directory: Path) -> dict[str, torch.Tensor]:
@@ -88,7 +82,7 @@ def ckpt(tmp_path_factory) -> tuple[Path, dict[str, torch.Tensor]]:
 def test_a_served_checkpoint_gives_the_in_process_chunks(ckpt):
     directory, ema = ckpt
     cfg = serve_config()
-    policy = load_lap_policy(directory, cfg)
+    policy = LapPolicy.from_checkpoint(directory, cfg)
     for name, p in policy.model.named_parameters():  # EMA weights are what is served
         torch.testing.assert_close(p, ema[name], rtol=0, atol=0)
     assert policy.lang.rotation_step_deg == 5.0
@@ -99,9 +93,19 @@ def test_a_served_checkpoint_gives_the_in_process_chunks(ckpt):
             np.testing.assert_array_equal(client.infer(req)["actions"], policy.infer(req)["actions"])
 
 
+def test_serving_refuses_a_params_file_with_another_rotation_step_than_the_checkpoint(ckpt):
+    directory, _ = ckpt
+    with pytest.raises(ValueError, match=r"serving .*rotation_step_deg 5\.0 against 10\.0 in the params file"):
+        LapPolicy.from_checkpoint(directory, serve_config(), params_lang=LanguageActionConfig(rotation_step_deg=10.0))
+    five = LanguageActionConfig(rotation_step_deg=5)
+    agreeing = LapPolicy.from_checkpoint(directory, serve_config(), params_lang=five)
+    silent = LapPolicy.from_checkpoint(directory, serve_config(), params_lang=LanguageActionConfig())  # keys left out
+    assert agreeing.lang.rotation_step_deg == silent.lang.rotation_step_deg == 5.0
+
+
 def test_raw_weights_are_served_when_ema_is_off(ckpt):
     directory, ema = ckpt
-    policy = load_lap_policy(directory, serve_config(use_ema=False))
+    policy = LapPolicy.from_checkpoint(directory, serve_config(use_ema=False))
     name, p = next(iter(policy.model.named_parameters()))
     assert not torch.equal(p, ema[name])
 

@@ -12,9 +12,9 @@ from openpi_client import image_tools
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from lap.language_action import euler_to_matrix, matrix_to_rot6d
-from lap.serve.loading import load_lap_policy
+from lap.serve.policy import LapPolicy
 from lap.train.convert import convert
-from tests.integration.serve_fixtures import running, serve_config
+from tests.helpers.serve import running, serve_config
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "reference"
 
@@ -67,7 +67,7 @@ def libero_request(rng: np.random.Generator) -> dict:
 @pytest.mark.parametrize("make_request", [droid_request, libero_request], ids=["droid", "libero"])
 def test_reference_clients_get_the_reference_flow_answer(checkpoint: Path, make_request) -> None:  # noqa: ANN001
     cfg = serve_config()
-    policy = load_lap_policy(checkpoint, cfg)
+    policy = LapPolicy.from_checkpoint(checkpoint, cfg)
     with running(policy, cfg) as server:
         client = WebsocketClientPolicy(host=server.host, port=server.port)
         assert client.get_server_metadata()["action_horizon"] == 8
@@ -79,7 +79,7 @@ def test_reference_clients_get_the_reference_flow_answer(checkpoint: Path, make_
 
 def test_text_mode_answers_a_7_vector_and_the_reasoning(checkpoint: Path) -> None:
     cfg = serve_config(decode_text=True, max_new_tokens=8)
-    policy = load_lap_policy(checkpoint, cfg)
+    policy = LapPolicy.from_checkpoint(checkpoint, cfg)
     with running(policy, cfg) as server:
         client = WebsocketClientPolicy(host=server.host, port=server.port)
         request = libero_request(np.random.default_rng(1))

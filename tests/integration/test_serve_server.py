@@ -20,16 +20,10 @@ from lap.serve.client import PolicyClient, ServerClosedError, healthz, ping
 from lap.serve.protocol import ServeError, pack
 from lap.serve.request import example_request
 from lap.serve.server import PolicyServer, RunningServer, server_token
-from tests.integration.serve_fixtures import running, serve_config, tiny_policy
-from tests.unit.test_serve_protocol import openpi_pack, openpi_unpack
+from tests.helpers.openpi_codec import openpi_pack, openpi_unpack
+from tests.helpers.serve import running, serve_config, tiny_policy
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny models on a shared 2-core machine: a second thread only spins
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

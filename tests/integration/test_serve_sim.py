@@ -8,21 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from lap.config import ClosedLoopConfig
 from lap.serve.sim import ServedChunkPolicy
-from tests.integration.serve_fixtures import running, serve_config, tiny_policy
+from tests.helpers.serve import running, serve_config, tiny_policy
 
-pytestmark = pytest.mark.sim
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = [pytest.mark.sim, pytest.mark.usefixtures("one_thread")]
 
 
 def recording(infer, chunks):

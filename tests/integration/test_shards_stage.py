@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from lap.data.shards import load_manifest
-from tests.unit.shard_fixtures import write_params, write_sources
+from lap.data.shard_files import load_manifest
+from tests.helpers.shards import write_params, write_sources
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from lap.config import LanguageActionConfig
-from lap.data.lerobot import LeRobotDataset
-from lap.data.sources import lerobot_raw
-from lap.data.standardize import standardize_episode
+from lap.data.readers.lerobot import LeRobotDataset
+from lap.data.readers.sources import lerobot_raw
+from lap.data.readers.standardize import standardize_episode
 from lap.data.table import get_entry
 from lap.language_action import motion_to_text, parse_motion, window_motion, window_steps_for
 from lap.language_action.geometry import quat_to_matrix

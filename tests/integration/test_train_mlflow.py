@@ -4,7 +4,6 @@ params, metric series, system metrics, artifacts, and a checkpoint that reloads 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -16,34 +15,24 @@ from safetensors.torch import load_file
 
 from lap.config import dump_params
 from lap.model.vla import LapModel
-from lap.ops import mlflow_server
 from lap.tracking import ModelRegistry
 from lap.train import checkpoint
 from pipelines import pretrain
-from tests.unit.test_train_support import built_shards, make_params, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import make_params
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[mlflow_server.MlflowServer]:
-    with mlflow_server.start_server(tmp_path_factory.mktemp("mlflow"), timeout_s=180) as srv:
-        yield srv
-
-
-def test_pretrain_run_is_complete_in_mlflow_and_its_checkpoint_reloads(tmp_path, shards, server):
+def test_pretrain_run_is_complete_in_mlflow_and_its_checkpoint_reloads(tmp_path, shards, tracking_server):
     params = make_params(
-        tmp_path, shards, tracking_uri=server.url,
+        tmp_path, shards, tracking_uri=tracking_server.url,
         tracking={"log_system_metrics": True, "system_metrics_interval_s": 0.5}, pretrain={"val_every": 2},
     )  # fmt: skip
     params_file = tmp_path / "params.yaml"
     params_file.write_text(dump_params(params))
     assert pretrain.main(["--params", str(params_file), "--base-dir", str(tmp_path), "--method", "lap"]) == 0
     manifest = json.loads((tmp_path / "outputs" / "pretrain" / "lap-tiny.json").read_text())
-    client = MlflowClient(server.url)
+    client = MlflowClient(tracking_server.url)
     run = client.get_run(manifest["mlflow_run_id"])
     assert run.info.status == "FINISHED" and run.info.run_name.startswith("lap-tiny-")
     assert client.get_experiment(run.info.experiment_id).name == "lap-pretrain"
@@ -76,11 +65,11 @@ def test_pretrain_run_is_complete_in_mlflow_and_its_checkpoint_reloads(tmp_path,
 
     local = load_file(f"{manifest['checkpoint']}/{checkpoint.WEIGHTS}")
     got = download_artifacts(run_id=run.info.run_id, artifact_path="checkpoint", dst_path=str(tmp_path / "dl"),
-                             tracking_uri=server.url)  # fmt: skip
+                             tracking_uri=tracking_server.url)  # fmt: skip
     policy = checkpoint.load_policy(got)
     assert isinstance(policy.model, LapModel) and policy.step == 4
     assert all(torch.equal(v, local[k]) for k, v in policy.model.state_dict().items())
 
-    registry = ModelRegistry(params.tracking.model_copy(update={"uri": server.url}), "it-train-policy")
+    registry = ModelRegistry(params.tracking.model_copy(update={"uri": tracking_server.url}), "it-train-policy")
     version = registry.register(run.info.run_id, "checkpoint")
     assert checkpoint.load_policy(registry.download(version, tmp_path / "registry")).step == 4

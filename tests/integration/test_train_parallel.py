@@ -12,12 +12,9 @@ import torch.multiprocessing as mp
 
 from lap.train import checkpoint, driver, launcher
 from lap.train.job import TrainJob
-from tests.unit.test_train_support import built_shards, make_params, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import make_params
 
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
 def _rank(rank: int, port: int, config: dict) -> None:

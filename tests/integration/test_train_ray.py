@@ -12,16 +12,11 @@ import pytest
 from lap import tracking
 from lap.train import checkpoint, driver, launcher
 from lap.train.session import checkpoint_name
-from tests.unit.test_train_support import built_shards, make_params, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import make_params
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
 TWO_WORKERS = {"executor": "ray", "ray": {"num_workers": 2, "cpus_per_worker": 0.5, "max_failures": 1}}
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -15,20 +15,15 @@ from pathlib import Path
 import pytest
 
 from lap.config import RayConfig, dump_params
-from lap.ops import ray_cluster
-from lap.ops.mlflow_server import free_port
+from lap.services import ray_cluster
+from lap.services.mlflow_server import free_port
 from lap.train import checkpoint
-from tests.unit.test_train_support import built_shards, make_params
+from tests.helpers.train import make_params
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[2]
 EXCLUDES = ["/.venv", "/data", "/outputs", "/mlflow", "/.git"]  # gitignore syntax: anchored at the root
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -16,16 +16,11 @@ import pytest
 from lap import tracking
 from lap.train import checkpoint, driver
 from lap.train.session import complete_checkpoints
-from tests.unit.test_train_support import built_shards, make_params, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import make_params
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
 NUM_STEPS = 12
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
 
 
 @pytest.fixture

@@ -10,14 +10,11 @@ from mlflow import MlflowClient
 from lap.config import dump_params
 from lap.tracking import PARENT_TAG, RUN_KEY_TAG
 from pipelines import sweep
-from tests.unit.test_train_support import built_shards, make_params, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import make_params
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 SWEEP = {"num_steps": 2, "metric": "val/flow_loss"}
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
 
 
 def _run(tmp_path, shards, executor: str, grid: str, pretrain=None, **sweep_section) -> tuple[dict, MlflowClient]:

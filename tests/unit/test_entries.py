@@ -9,9 +9,9 @@ import yaml
 
 from lap import config
 from lap.data.entry import FLIP_X, DatasetEntry, GripperSpec, PoseSpec, axes_names, parse_axes
-from lap.data.rlds import RawEpisode
-from lap.data.sources import EXCLUDED, SkipCounter, SkipPolicy
-from lap.data.standardize import standardize_counted
+from lap.data.readers.raw import RawEpisode
+from lap.data.readers.sources import EXCLUDED, SkipCounter, SkipPolicy
+from lap.data.readers.standardize import standardize_counted
 from lap.data.table import TABLE, builtin_entries, get_entry, load_entries
 
 FRANKA = {

@@ -17,10 +17,10 @@ import yaml
 from fsspec.implementations.memory import MemoryFileSystem
 
 from lap.config import ConfigError, FetchConfig, FetchSource, Params, validate_params
-from lap.data import rlds_writer
 from lap.data.fetch import FetchError, remote_checksums, run_fetch
+from lap.data.writers import rlds as rlds_writer
 from pipelines import fetch as stage
-from tests.unit import rlds_fixtures as fx
+from tests.helpers import rlds as fx
 
 
 def _rlds_source(root):

@@ -1,5 +1,5 @@
 """infra/: the Ray launcher YAML (Ray's own validator), the RayJob (a structural schema), every k8s manifest,
-yamllint, the schedules (cron, systemd, CronJob, GitHub Actions), and the command lines lap/ops builds."""
+yamllint, the schedules (cron, systemd, CronJob, GitHub Actions), and the command lines lap/services builds."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from yamllint import linter
 from yamllint.config import YamlLintConfig
 
 from lap.config import RayConfig, TrackingConfig
-from lap.ops import mlflow_server, ray_cluster
+from lap.services import mlflow_server, ray_cluster
 
 REPO = Path(__file__).resolve().parents[2]
 INFRA = REPO / "infra"
@@ -351,7 +351,7 @@ def test_github_workflow() -> None:
     assert any(RETRAIN in s.get("run", "") for s in job["steps"])
 
 
-# -- the command lines lap/ops builds ---------------------------------------------------------------------
+# -- the command lines lap/services builds ---------------------------------------------------------------------
 
 
 def test_mlflow_server_command(tmp_path: Path) -> None:

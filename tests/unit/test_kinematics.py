@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from lap.data.entry import DatasetEntry, GripperSpec, KinematicsSpec, PoseSpec
-from lap.data.kinematics import KinematicsError, build_chain, chain_for, load_model, model_positions
-from lap.data.rlds import RawEpisode
-from lap.data.standardize import EpisodeError, standardize_episode
+from lap.data.readers.kinematics import KinematicsError, build_chain, chain_for, load_model, model_positions
+from lap.data.readers.raw import RawEpisode
+from lap.data.readers.standardize import EpisodeError, standardize_episode
 from lap.language_action.geometry import euler_to_matrix, quat_to_matrix
-from tests.unit.robot_models import ARM6_JOINTS, ARM6_TOOL, write_arm6
+from tests.helpers.robot_models import ARM6_JOINTS, ARM6_TOOL, write_arm6
 
 mujoco = pytest.importorskip("mujoco")
 

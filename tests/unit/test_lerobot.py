@@ -14,8 +14,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from lap.data.errors import DatasetError
-from lap.data.lerobot import FeatureSpec, LeRobotDataset, LeRobotWriter, read_lerobot
-from tests.unit.lerobot_fixtures import FEATURES, make_episode, psnr, write_v21
+from lap.data.readers.lerobot import FeatureSpec, LeRobotDataset, read_lerobot
+from lap.data.writers.lerobot import LeRobotWriter
+from tests.helpers.lerobot import FEATURES, make_episode, psnr, write_v21
 
 # Codec tolerance (AV1 at crf 30, yuv420p, 32x48 frames of the smooth test content): per-episode PSNR
 # >= 30 dB and mean absolute error <= 5 levels of 255; and every decoded frame is closer to its own

@@ -12,25 +12,12 @@ import torch
 
 from lap.config import LoaderConfig
 from lap.data.augment import augment_batch, drop_wrist, make_generator
-from lap.data.loader import FAST_OFFSET, Collator, LoaderState, ShardLoader, collate_ray_batch, target_format_for
-from lap.data.shards import load_manifest
+from lap.data.collate import FAST_OFFSET, Collator, collate_ray_batch, target_format_for
+from lap.data.loader import LoaderState, ShardLoader
+from lap.data.shard_files import load_manifest
 from lap.language_action import FastTokens, Vla0Digits
-from tests.unit.shard_fixtures import cached_build
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Two cores shared with other work: torch's intra-op threads only contend here.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    _, out, _ = cached_build(tmp_path_factory)
-    return out / "shards"
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

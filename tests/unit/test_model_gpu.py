@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from lap.model import build_model
-from lap.model.presets import derive, tiny
+from lap.model.config import derive, tiny
 from lap.model.synthetic import synthetic_batch
-from tests.unit.test_model_support import GEMMA3_TINY, randomize
+from tests.helpers.model import GEMMA3_TINY, randomize
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 

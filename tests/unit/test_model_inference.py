@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from lap.model import build_model
-from lap.model.presets import derive, tiny
+from lap.model.config import derive, tiny
 from lap.model.synthetic import synthetic_batch
-from tests.unit.test_model_support import GEMMA3_TINY, one_thread, randomize  # noqa: F401 (autouse fixture)
+from tests.helpers.model import GEMMA3_TINY, randomize
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 CONFIGS = {"gemma": tiny(), "gemma3": GEMMA3_TINY}
 

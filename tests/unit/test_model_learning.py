@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from lap.model import build_model
-from lap.model.presets import tiny
+from lap.model.config import tiny
 from lap.model.synthetic import synthetic_batch
 from lap.types import Batch
-from tests.unit.test_model_support import one_thread  # noqa: F401 (autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 MAX_STEPS = 200
 VOCAB = tiny().vocab_size

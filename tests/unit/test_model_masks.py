@@ -8,11 +8,13 @@ import pytest
 import torch
 
 from lap.model import build_model, masks
-from lap.model.presets import derive, tiny
+from lap.model.config import derive, tiny
 from lap.model.sizes import vlm_parameters
 from lap.model.synthetic import synthetic_batch
 from lap.types import Batch
-from tests.unit.test_model_support import GEMMA3_TINY, one_thread, randomize  # noqa: F401 (autouse fixture)
+from tests.helpers.model import GEMMA3_TINY, randomize
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 VARIANTS = ("lap", "pi05_fast", "pi0", "vla0", "lap_cotrain")
 

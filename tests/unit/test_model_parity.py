@@ -11,7 +11,9 @@ from safetensors.torch import load_file, save_file
 from lap.model import build_model
 from lap.model.weights import load_vlm_weights, model_config_from_hf
 from lap.types import Batch
-from tests.unit.test_model_support import one_thread, randomize  # noqa: F401 (autouse fixture)
+from tests.helpers.model import randomize
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 transformers = pytest.importorskip("transformers")
 

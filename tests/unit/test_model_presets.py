@@ -10,9 +10,11 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
 from lap import cli, config
-from lap.model import build_model, presets
+from lap.model import build_model
+from lap.model import config as presets
 from lap.model.synthetic import synthetic_batch
-from tests.unit.test_model_support import one_thread  # noqa: F401 (autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 FULL = sorted(presets.PUBLISHED_VLM_PARAMS)
 

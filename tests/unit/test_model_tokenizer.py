@@ -13,7 +13,8 @@ from lap.model.losses import TokenClasses
 from lap.model.synthetic import synthetic_batch
 from lap.model.tokenizer import load_tokenizer, train_tokenizer
 from lap.types import Tokenizer
-from tests.unit.test_model_support import one_thread  # noqa: F401 (autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 CORPUS = [
     "Task: pick up the red cup, predict the robot's action in the end-effector frame; State: 131 92 180 127; Answer: ",

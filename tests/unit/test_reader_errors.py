@@ -15,13 +15,13 @@ from click.testing import CliRunner
 from lap.cli import main as cli
 from lap.config import SourceConfig
 from lap.data import video as video_mod
-from lap.data.blocks import list_blocks, read_block
 from lap.data.errors import DatasetError
-from lap.data.lerobot import LeRobotDataset
-from lap.data.sources import SkipCounter, SkipPolicy, lerobot_roots
-from lap.data.standardize import iter_episodes
-from lap.data.synthetic_sources import write_sim_like_dataset
+from lap.data.readers.lerobot import LeRobotDataset
+from lap.data.readers.sources import SkipCounter, SkipPolicy, lerobot_roots
+from lap.data.readers.standardize import iter_episodes
+from lap.data.shards.blocks import list_blocks, read_block
 from lap.data.table import get_entry
+from lap.data.writers.synthetic import write_sim_like_dataset
 
 PRIMARY = "observation.images.primary"
 VIDEO = f"videos/{PRIMARY}/chunk-000/file-000.mp4"
@@ -155,9 +155,9 @@ def test_lap_inspect_verify_decodes_every_frame(src, pristine):
 
 
 def test_verify_reads_rlds_images(tmp_path):
-    from lap.data.rlds_writer import write_rlds_dataset
-    from lap.data.verify import verify_source
-    from tests.unit.rlds_fixtures import FLAT_FEATURES, flat_episode
+    from lap.data.readers.verify import verify_source
+    from lap.data.writers.rlds import write_rlds_dataset
+    from tests.helpers.rlds import FLAT_FEATURES, flat_episode
 
     rng = np.random.default_rng(0)
     episodes = [[flat_episode(rng, 4, 0), flat_episode(rng, 5, 1)]]

@@ -21,12 +21,12 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from lap.data.rlds_writer import write_rlds_dataset
-from lap.data.synthetic_sources import write_sim_like_dataset
-from lap.data.tfexample import frame_record, iter_records
-from tests.unit.lerobot_fixtures import make_episode, write_v21
-from tests.unit.reader_fuzz import Sandbox, read_source
-from tests.unit.rlds_fixtures import DROID_FEATURES, FLAT_FEATURES, droid_episode, flat_episode
+from lap.data.readers.tfexample import frame_record, iter_records
+from lap.data.writers.rlds import write_rlds_dataset
+from lap.data.writers.synthetic import write_sim_like_dataset
+from tests.helpers.lerobot import make_episode, write_v21
+from tests.helpers.reader_fuzz import Sandbox, read_source
+from tests.helpers.rlds import DROID_FEATURES, FLAT_FEATURES, droid_episode, flat_episode
 
 TIMEOUT_S = 60.0  # a whole tiny dataset reads in well under a second; the machine is shared
 FUZZ = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

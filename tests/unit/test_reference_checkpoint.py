@@ -126,14 +126,17 @@ def test_convert_refuses_a_non_empty_destination_and_a_missing_tokenizer(tmp_pat
 
 def test_consumers_take_the_checkpoints_convention_and_refuse_a_disagreeing_params_file(converted: Path) -> None:
     from lap.config import LanguageActionConfig, ServeConfig
-    from lap.serve.loading import load_lap_policy
+    from lap.serve.policy import LapPolicy
 
     job = checkpoint.read_config(converted)
-    assert checkpoint.checkpoint_convention(job, LanguageActionConfig(), what="x") == "reference"  # key left out
-    assert checkpoint.checkpoint_convention(job, LanguageActionConfig(convention="reference"), what="x") == "reference"
-    with pytest.raises(ValueError, match="trained with language_action.convention 'reference'"):
-        checkpoint.checkpoint_convention(job, LanguageActionConfig(convention="exact"), what="serving")
+    taken = checkpoint.checkpoint_language_action(job, LanguageActionConfig(), what="x")  # key left out
+    assert taken.convention == "reference"
+    agreeing = LanguageActionConfig(convention="reference")
+    assert checkpoint.checkpoint_language_action(job, agreeing, what="x").convention == "reference"
+    with pytest.raises(ValueError, match="trained with language_action convention 'reference' against 'exact'"):
+        checkpoint.checkpoint_language_action(job, LanguageActionConfig(convention="exact"), what="serving")
+    exact = LanguageActionConfig(convention="exact")
     with pytest.raises(ValueError, match="serving"):
-        load_lap_policy(converted, ServeConfig(device="cpu"), params_lang=LanguageActionConfig(convention="exact"))
-    policy = load_lap_policy(converted, ServeConfig(device="cpu", warmup=False))
+        LapPolicy.from_checkpoint(converted, ServeConfig(device="cpu"), params_lang=exact)
+    policy = LapPolicy.from_checkpoint(converted, ServeConfig(device="cpu", warmup=False))
     assert policy.lang.convention == "reference"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lap.config import LanguageActionConfig
-from lap.data.samples import episode_chunks, episode_motions
+from lap.data.shards.samples import episode_chunks, episode_motions
 from lap.data.table import TABLE
 from lap.language_action import motion_to_text
 from lap.types import Episode

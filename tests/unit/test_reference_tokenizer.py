@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lap.data.loader import Collator
-from lap.data.samples import encode_jpeg
+from lap.data.collate import Collator
+from lap.data.rows import encode_jpeg
 from lap.language_action import LapText, build_prompt, state_tokens
 from lap.model.tokenizer import load_tokenizer
 from lap.types import LASample

@@ -14,8 +14,8 @@ import pytest
 import yaml
 
 from lap.config import dump_params, validate_params
-from lap.ops.retrain import changes
-from lap.ops.retrain.runner import EXIT_FAILED, EXIT_OK
+from lap.retrain import changes
+from lap.retrain.runner import EXIT_FAILED, EXIT_OK
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 

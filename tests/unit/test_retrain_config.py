@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from lap.config import ConfigError, load_params, validate_params
-from lap.ops.retrain.runner import EXIT_FAILED, EXIT_OK, EXIT_REJECTED, RetrainPaths, exit_code
+from lap.retrain.runner import EXIT_FAILED, EXIT_OK, EXIT_REJECTED, RetrainPaths, exit_code
 
 
 def test_repository_params_have_a_valid_retrain_section(repo_root) -> None:

@@ -9,8 +9,8 @@ from lap.config import ClosedLoopGateConfig, GateConfig, OfflineGateConfig
 from lap.eval.closed_loop import ClosedLoopResult, TaskSuccess
 from lap.eval.intervals import estimate_success
 from lap.eval.paired import PairedTrials, pair_trials, trial_outcomes
-from lap.ops.retrain.evaluation import Evaluation
-from lap.ops.retrain.gate import decide
+from lap.retrain.evaluation import Evaluation
+from lap.retrain.gate import decide
 
 
 def closed_loop(outcomes: dict[tuple[str, bool], list[bool]], seed: int = 100) -> ClosedLoopResult:

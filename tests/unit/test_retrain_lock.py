@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 
 from lap.config import dump_params, validate_params
-from lap.ops.retrain.lock import RetrainLocked, hold_lock
-from lap.ops.retrain.runner import EXIT_LOCKED
+from lap.retrain.lock import RetrainLocked, hold_lock
+from lap.retrain.runner import EXIT_LOCKED
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-HOLDER = "import sys, time; from lap.ops.retrain.lock import hold_lock\nwith hold_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(120)\n"  # noqa: E501
+HOLDER = "import sys, time; from lap.retrain.lock import hold_lock\nwith hold_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(120)\n"  # noqa: E501
 
 
 def test_second_run_exits_with_the_lock_code(tmp_path: Path) -> None:

@@ -9,8 +9,8 @@ import struct
 import numpy as np
 import pytest
 
-from lap.data import rlds, rlds_writer
-from lap.data.tfexample import (
+from lap.data.readers import rlds
+from lap.data.readers.tfexample import (
     RecordError,
     decode_varints,
     encode_example,
@@ -20,7 +20,8 @@ from lap.data.tfexample import (
     parse_example,
     write_records,
 )
-from tests.unit import rlds_fixtures as fx
+from lap.data.writers import rlds as rlds_writer
+from tests.helpers import rlds as fx
 
 # -- the Example wire format ------------------------------------------------------------------------
 

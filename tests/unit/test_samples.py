@@ -6,19 +6,8 @@ import numpy as np
 import pytest
 
 from lap.config import LanguageActionConfig
-from lap.data.samples import (
-    SampleSpec,
-    decode_jpeg,
-    encode_jpeg,
-    episode_chunks,
-    episode_samples,
-    episode_state,
-    resize_and_encode,
-    resize_with_pad,
-    row_to_sample,
-    row_unit,
-    samples_to_table,
-)
+from lap.data.rows import decode_jpeg, encode_jpeg, resize_and_encode, resize_with_pad, row_to_sample, samples_to_table
+from lap.data.shards.samples import SampleSpec, episode_chunks, episode_samples, episode_state, row_unit
 from lap.language_action import (
     FLIP_X,
     NormStats,

@@ -27,7 +27,7 @@ from lap.serve.request import (
     parse_request,
 )
 from lap.types import STATE_DIM
-from tests.unit.test_serve_protocol import openpi_pack
+from tests.helpers.openpi_codec import openpi_pack
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

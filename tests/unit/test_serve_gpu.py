@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lap.serve.request import example_request
-from tests.integration.serve_fixtures import serve_config, tiny_policy
+from tests.helpers.serve import serve_config, tiny_policy
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 

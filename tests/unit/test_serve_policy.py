@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from lap.data.loader import Collator
+from lap.data.collate import Collator
 from lap.language_action import LapText, normalize, state_tokens
 from lap.serve.policy import serving_dtypes
 from lap.serve.protocol import RequestError
 from lap.serve.request import example_request, parse_request
-from tests.integration.serve_fixtures import serve_config, tiny_policy
+from tests.helpers.serve import serve_config, tiny_policy
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

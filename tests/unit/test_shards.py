@@ -14,14 +14,14 @@ from PIL import Image
 
 from lap.cli import main as cli
 from lap.config import DataConfig, LanguageActionConfig, SourceConfig
-from lap.data.blocks import sha256_file
-from lap.data.mixture import plan_mixture
-from lap.data.samples import episode_chunks, episode_state
-from lap.data.shards import bucket_of, build_shards, load_manifest
-from lap.data.standardize import iter_episodes
-from lap.data.stats import load_stats_manifest, run_stats
+from lap.data.readers.standardize import iter_episodes
+from lap.data.shards.build import bucket_of, build_shards, load_manifest
+from lap.data.shards.mixture import plan_mixture
+from lap.data.shards.samples import episode_chunks, episode_state
+from lap.data.shards.stats import load_stats_manifest, run_stats
+from lap.files import sha256_file
 from lap.language_action import FastTokens, NormStats, normalize
-from tests.unit.shard_fixtures import PARTS, WEIGHTS, cached_build, configs
+from tests.helpers.shards import PARTS, WEIGHTS, cached_build, configs
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +194,7 @@ def test_stats_match_exact_quantiles_and_ship_with_the_shards(built):
 
 
 def _lenient():
-    from lap.data.sources import SkipPolicy
+    from lap.data.readers.sources import SkipPolicy
 
     return SkipPolicy(skip_invalid=True, max_skip_fraction=1.0)
 
@@ -252,8 +252,8 @@ def test_stage_outputs_replace_their_own_files_only(built, tmp_path):
 
 def test_a_resumed_build_removes_the_temporary_files_of_the_killed_run(tmp_path):
     from lap.config import ShardsConfig
-    from lap.data.blocks import atomic_write_json
-    from lap.data.shards import _prepare_dirs
+    from lap.data.shards.build import _prepare_dirs
+    from lap.files import atomic_write_json
 
     cfg = ShardsConfig(out_dir=str(tmp_path / "shards"))
     work = _prepare_dirs(cfg, "fp")
@@ -279,7 +279,7 @@ def test_reference_convention_is_recorded_and_stats_of_the_other_one_are_refused
     assert run_stats(data, stats, convention="reference")["language_action_convention"] == "reference"
     manifest = build_shards(data, cfg, lang)
     assert manifest["language_action_convention"] == "reference"
-    from lap.data.samples import episode_motions
+    from lap.data.shards.samples import episode_motions
     from lap.language_action import motion_to_text, window_steps_for
 
     episodes = {e.episode_id: e for e in iter_episodes(root / "a", "sim")}

@@ -126,11 +126,12 @@ def test_the_blind_expert_plans_for_the_nominal_cube_whatever_the_scene_shows():
 
 
 def test_demonstrator_noise_is_a_seeded_process_of_the_configured_size():
-    from lap.sim.recorder import DemoNoise
+    from lap.sim.config import DemoNoiseConfig
+    from lap.sim.noise import perturbation
 
-    assert not DemoNoise().enabled and DemoNoise(rotation_deg=1.0).enabled
-    noise = DemoNoise(translation_m=0.01, rotation_deg=3.0, correlation_s=0.5)
-    perturb, again = noise.process(7, 10.0, 4000), noise.process(7, 10.0, 4000)
+    assert not DemoNoiseConfig().enabled and DemoNoiseConfig(rotation_deg=1.0).enabled
+    noise = DemoNoiseConfig(translation_m=0.01, rotation_deg=3.0, correlation_s=0.5)
+    perturb, again = perturbation(noise, 7, 10.0, 4000), perturbation(noise, 7, 10.0, 4000)
     sent = [perturb(t, np.zeros(3), np.eye(3)) for t in range(4000)]
     offsets = np.array([pos for pos, _ in sent])
     assert np.allclose(offsets.std(axis=0), 0.01, rtol=0.2)  # the stationary std per axis

@@ -8,15 +8,16 @@ import json
 import numpy as np
 import pytest
 
-from lap.data import rlds_writer as w
-from lap.data.lerobot import FeatureSpec, LeRobotWriter
-from lap.data.rlds import RawEpisode
-from lap.data.sources import SkipCounter, SkipLimitError, SkipPolicy
-from lap.data.standardize import EpisodeError, iter_episodes, primary_image_key, rel2abs, standardize_counted
+from lap.data.readers.lerobot import FeatureSpec
+from lap.data.readers.raw import RawEpisode
+from lap.data.readers.sources import SkipCounter, SkipLimitError, SkipPolicy
+from lap.data.readers.standardize import EpisodeError, iter_episodes, primary_image_key, rel2abs, standardize_counted
 from lap.data.table import OXE_MIXTURE, TABLE
+from lap.data.writers import rlds as w
+from lap.data.writers.lerobot import LeRobotWriter
 from lap.language_action.geometry import make_pose
 from lap.language_action.text import describe_motion
-from tests.unit import std_layouts as L
+from tests.helpers import std_layouts as L
 
 # The reference rotates these wrist cameras by 180 degrees (`datasets/registry.py`, rotation_applied).
 WRIST_ROTATED = {
@@ -282,7 +283,7 @@ def test_nested_lerobot_datasets_keep_distinct_episode_ids(tmp_path):
 def test_reference_keep_ranges_keep_the_episode_whole_and_mark_the_kept_steps():
     """language_action.convention: reference (DROID): windows and chunks on the whole trajectory, frames filtered
     afterwards; every step is accounted for, the kept ones in metadata["keep_steps"]."""
-    from lap.data.standardize import keep_mask, kept_steps
+    from lap.data.readers.standardize import keep_mask, kept_steps
 
     raw = L.droid()
     key = "--".join(raw.metadata[k] for k in TABLE["droid"].keep_ranges_keys)

@@ -11,18 +11,15 @@ import torch
 from safetensors.torch import load_file
 
 from lap.data.loader import ShardLoader
-from lap.data.shards import load_manifest
+from lap.data.shard_files import load_manifest
+from lap.data.shards.finetune import make_finetune_shards
 from lap.model import build_model
-from lap.train import checkpoint, launcher, parallel
+from lap.train import checkpoint, driver, launcher, parallel
 from lap.train.data import load_assets, loader_config, make_collator
-from lap.train.finetune_data import make_finetune_shards
 from lap.train.session import LocalSession, checkpoint_name, complete_checkpoints
-from tests.unit.test_train_support import built_shards, make_job, one_thread  # noqa: F401 (autouse fixture)
+from tests.helpers.train import make_job, make_params
 
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    return built_shards(tmp_path_factory)
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 
 def _history(run_dir) -> dict[int, dict]:
@@ -52,6 +49,16 @@ def test_stop_and_resume_continues_like_an_uninterrupted_run(tmp_path, shards, c
     final_a = load_file(str(straight.run_dir / checkpoint_name(4) / checkpoint.RAW_WEIGHTS))
     final_b = load_file(str(resumed.run_dir / checkpoint_name(4) / checkpoint.RAW_WEIGHTS))
     assert final_a.keys() == final_b.keys() and all(torch.equal(final_a[k], final_b[k]) for k in final_a)
+
+
+def test_training_reads_the_shards_language_action_and_refuses_a_params_file_that_differs(tmp_path, shards):
+    recorded = load_manifest(shards)["params"]["language_action"]
+    assert make_job(tmp_path, shards).language_action.model_dump(mode="json") == recorded
+    other = recorded["rotation_step_deg"] * 2
+    params = make_params(tmp_path, shards, language_action={"rotation_step_deg": other})
+    wrong = rf"rotation_step_deg {recorded['rotation_step_deg']!r} against {other!r} in the params file"
+    with pytest.raises(ValueError, match=rf"manifest\.json: the shards were written with language_action {wrong}"):
+        driver.pretrain_job(params, "lap", base_dir=tmp_path)
 
 
 def test_checkpoint_layout_and_load_policy(tmp_path, shards):
@@ -137,7 +144,7 @@ def test_lap_train_cli_runs_the_pretrain_entry_point(tmp_path, shards):
 
     from lap.cli import main
     from lap.config import dump_params
-    from tests.unit.test_train_support import make_params
+    from tests.helpers.train import make_params
 
     params_file = tmp_path / "params.yaml"
     params_file.write_text(dump_params(make_params(tmp_path, shards, pretrain={"num_steps": 2, "val_every": 2})))

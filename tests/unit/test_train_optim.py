@@ -26,7 +26,8 @@ from lap.model.synthetic import synthetic_batch
 from lap.train import parallel, step
 from lap.train.optim import Ema, build_optimizer, build_scheduler, ema_decay, lr_at
 from lap.train.sweep import expand
-from tests.unit.test_train_support import one_thread  # noqa: F401 (autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 CFG = OptimConfig(lr=1e-3, warmup_steps=4)
 

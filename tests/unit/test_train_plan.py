@@ -15,7 +15,8 @@ from click.testing import CliRunner
 
 from lap.model import build_model
 from lap.train.plan import StepSpec, measure_step, plan_step
-from tests.unit.test_model_support import one_thread  # noqa: F401 (autouse: one torch thread per module)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 TOLERANCE = 0.10  # the acceptance line; the figures agree to 0.2% (docs/scaling.md)
 SMALL = dict(world_size=1, strategy="none", micro_batch=4, dtype="float32", text_tokens=48, answer_tokens=12)

@@ -12,15 +12,17 @@ import numpy as np
 import pytest
 import yaml
 
-from lap.config import Params, _deep_merge
-from lap.data.kinematics import chain_for
-from lap.data.lerobot import LeRobotDataset
-from lap.data.sources import SkipCounter, lerobot_raw
-from lap.data.standardize import EpisodeError, iter_episodes, standardize_episode
-from lap.data.suggest import render, suggest_entry
+from lap.config import Params, deep_merge
+from lap.data.readers.kinematics import chain_for
+from lap.data.readers.lerobot import LeRobotDataset
+from lap.data.readers.sources import SkipCounter, lerobot_raw
+from lap.data.readers.standardize import EpisodeError, iter_episodes, standardize_episode
+from lap.data.readers.suggest import render, suggest_entry
 from lap.data.table import load_entries
-from tests.unit import layout_fixtures as L
-from tests.unit.test_train_support import FAST_TRAIN, built_shards, make_job, one_thread  # noqa: F401
+from tests.helpers import layouts as L
+from tests.helpers.train import FAST_TRAIN, built_shards, make_job
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
 pytest.importorskip("mujoco")
 
@@ -40,7 +42,7 @@ def _params(root, paths, **sections) -> Params:
         "mixtures": {"sim": [{"name": "sim", "path": "data/sim", "entry": "sim"}]}
         | {name: [{"name": name, "path": str(path), "entry": name}] for name, path in paths.items()},
     }
-    return Params.model_validate(_deep_merge({"data": data}, sections))
+    return Params.model_validate(deep_merge({"data": data}, sections))
 
 
 def _suggested(root, path, name):
@@ -132,23 +134,32 @@ def checkpoint(tmp_path_factory):
 
 @pytest.mark.parametrize("name", sorted(MODELS))
 def test_finetune_from_nothing_but_a_params_entry(layouts, checkpoint, tmp_path, name):
+    from lap.data.shards.finetune import make_mixture_finetune_shards
     from lap.train import driver
     from lap.train.checkpoint import TOKENIZER
-    from lap.train.finetune_data import make_mixture_finetune_shards
     from pipelines.finetune import finetune_job
 
     root, paths = layouts
     local = {"executor": "local", "progress": False}
-    train = _deep_merge(FAST_TRAIN, {"num_steps": 3, "ema": SHORT_EMA, "ray": {"storage_path": str(tmp_path / "runs")}})
+    train = deep_merge(FAST_TRAIN, {"num_steps": 3, "ema": SHORT_EMA, "ray": {"storage_path": str(tmp_path / "runs")}})
     params = _params(
         root, paths, stats=local, shards={**local, "fast_fit_rows": 500}, tracking={"enabled": False},
-        finetune=_deep_merge(train, {"mixture": name, "num_episodes": [4], "data_dir": str(tmp_path / "ft")}),
+        finetune=deep_merge(train, {"mixture": name, "num_episodes": [4], "data_dir": str(tmp_path / "ft")}),
     )  # fmt: skip
     built, ft = tmp_path / "ft" / name, tmp_path / "ft" / f"{name}-4"
 
     def shards():
         return make_mixture_finetune_shards(
-            params, name, None, 4, checkpoint=checkpoint, build_dir=built, out_dir=ft, rows_per_group=32, base=tmp_path
+            params,
+            name,
+            None,
+            4,
+            seed=params.finetune.episode_seed,
+            checkpoint=checkpoint,
+            build_dir=built,
+            out_dir=ft,
+            rows_per_group=32,
+            base=tmp_path,
         )
 
     data = shards()

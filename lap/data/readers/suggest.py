@@ -1,0 +1,215 @@
+"""`lap inspect DIR --suggest`: a standardization entry proposed from a dataset's features, as YAML to paste.
+
+Each guess comes from the features' names, shapes and sampled values, and is printed with its evidence:
+a unit-norm 4-column window is a quaternion (orthonormal 6 or 9 columns: rot6d, a matrix), the 3 columns
+before it the position, a column that sits at two values most of the time a gripper (commanded when it is
+in the action, measured when in the state), image and video features cameras (a name with wrist, hand or
+gripper: the wrist camera), a state of joint names with a model file (--model) forward kinematics, names
+of two arms (left_*, right_*) an arm to pick. What the data cannot tell (quaternion component order, the
+base frame's axes, Euler vs axis-angle, the model file of a joint-only arm) is listed under DECIDE.
+Finally the proposed entry is validated and tried on the sampled episodes; the result is printed too.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from lap.data.entry import NAME_PATTERN, DatasetEntry
+from lap.data.readers import rlds
+from lap.data.readers.guesses import (
+    JOINT_NAME,
+    Feature,
+    Layout,
+    Proposal,
+    guess_alignment,
+    guess_arm,
+    guess_cameras,
+    guess_grippers,
+    guess_kinematics,
+    guess_pose,
+    guess_target,
+)
+from lap.data.readers.lerobot import LeRobotDataset
+from lap.data.readers.lerobot_format import DEFAULT_FEATURES
+from lap.data.readers.sources import detect_format, iter_raw, lerobot_roots
+from lap.data.readers.standardize import standardize_episode
+
+NUM_SAMPLED = 8
+"""Episodes whose values the guesses are made from."""
+_BOOKKEEPING = {*DEFAULT_FEATURES, "is_first", "is_last", "is_terminal", "reward", "discount"}
+_FIELD_ORDER = (
+    "format", "embodiment", "fps", "primary_image", "wrist_image", "other_images", "pose", "kinematics",
+    "target_pose", "base_axes", "alignment", "gripper", "gripper_state", "instruction_keys", "arm",
+)  # fmt: skip
+
+
+# -- reading the dataset -------------------------------------------------------------------------------------
+
+
+def _lerobot_layout(path: Path) -> tuple[dict[str, Any], list[str], list[str], dict[str, Any]]:
+    roots = lerobot_roots(path)
+    ds = LeRobotDataset(roots[0])
+    cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
+    names = {k: f.get("names") for k, f in ds.features.items()}
+    summary = (
+        f"LeRobot {ds.version}, {sum(LeRobotDataset(r).num_episodes for r in roots)} episodes in {len(roots)} "
+        f"dataset(s), {ds.fps} fps, robot_type {ds.robot_type}, {len(ds.tasks)} tasks"
+    )
+    info = {"fps": float(ds.fps), "robot_type": ds.robot_type, "summary": summary}
+    return info, cameras, ["task"], names
+
+
+def _rlds_layout(path: Path) -> tuple[dict[str, Any], list[str], list[str], dict[str, Any]]:
+    info, leaves = rlds.load_builder(path)
+    steps = [leaf for leaf in leaves if leaf.in_steps]
+    cameras = [leaf.path for leaf in steps if leaf.kind == "image"]
+    texts = [leaf.path for leaf in steps if leaf.kind == "text" and re.search(r"instruction|language", leaf.path)]
+    summary = f"RLDS {info.get('name')} {info.get('version', '')}"
+    return {"fps": None, "robot_type": None, "summary": summary}, cameras, texts, {}
+
+
+def _names(value: Any, width: int) -> list[str] | None:
+    if isinstance(value, dict) and len(value) == 1:
+        value = next(iter(value.values()))
+    return list(value) if isinstance(value, list) and len(value) == width else None
+
+
+def read_layout(path: str | Path, split: str = "train") -> Layout:
+    """The features of the dataset at `path` and the values of its first NUM_SAMPLED episodes."""
+    path = Path(path)
+    fmt = detect_format(path)
+    raws = list(itertools.islice(iter_raw(path, fmt, split, with_images=False), NUM_SAMPLED))
+    if not raws:
+        raise ValueError(f"{path}: no episode in split {split!r} to propose an entry from")
+    info, cameras, texts, names = _lerobot_layout(path) if fmt == "lerobot" else _rlds_layout(path)
+    features = {}
+    for key, value in raws[0].steps.items():
+        value = np.asarray(value)
+        if key in _BOOKKEEPING or key in cameras or value.dtype.kind not in "fiub" or value.ndim == 0:
+            continue
+        rows = [np.asarray(r.steps[key], dtype=np.float64).reshape(len(r), -1) for r in raws if len(r)]
+        flat = np.concatenate(rows)
+        features[key] = Feature(key, _names(names.get(key), flat.shape[1]), flat, np.stack([r[0] for r in rows]))
+    return Layout(path=path, format=fmt, cameras=cameras, texts=texts, features=features, raws=raws, **info)
+
+
+# -- the proposal -------------------------------------------------------------------------------------------
+
+
+def _entry(name: str, p: Proposal) -> DatasetEntry:
+    return DatasetEntry.model_validate({"name": name, **p.fields})
+
+
+def _try(name: str, p: Proposal, layout: Layout) -> list[Any]:
+    """Validate the entry and standardize the sampled episodes with it; the findings go to p.checks."""
+    try:
+        entry = _entry(name, p)
+    except ValueError as exc:
+        p.checks.append(f"the proposal does not validate yet: {exc}".replace("\n", " "))
+        return []
+    episodes, errors = [], []
+    for raw in layout.raws:
+        try:
+            episodes.append(standardize_episode(entry, raw, with_images=False))
+        except ValueError as exc:
+            errors.append(str(exc))
+    if errors:
+        p.checks.append(f"{len(errors)} of {len(layout.raws)} sampled episodes do not standardize: {errors[0]}")
+    return episodes
+
+
+def suggest_entry(path: str | Path, *, name: str | None = None, model: str | Path | None = None) -> Proposal:
+    """The proposed entry for the dataset at `path` (module docstring)."""
+    layout = read_layout(path)
+    p = Proposal()
+    p.set("format", layout.format, "meta/info.json" if layout.format == "lerobot" else "dataset_info.json")
+    embodiment = layout.robot_type or re.sub(r"[^A-Za-z0-9_]+", "_", layout.path.name).strip("_") or "my_robot"
+    p.set("embodiment", embodiment, "info.json robot_type" if layout.robot_type else "the directory name (CHANGE)")
+    if layout.fps is None:
+        p.set("fps", 10.0, "RLDS stores no rate")
+        p.decide.append("fps: RLDS stores no control rate: set the rate the episodes were recorded at")
+    else:
+        p.set("fps", None, f"the dataset's own, {layout.fps:g} fps (info.json)")
+    arm = guess_arm(p, layout)
+    guess_cameras(p, layout, arm)
+    states = sorted((f for f in layout.features.values() if not f.is_action), key=lambda f: "state" not in f.key)
+    pose_columns: dict[str, set[int]] = {}
+    if guess_pose(p, layout, states):
+        spec = p.fields["pose"]
+        pose_columns[spec["key"]] = set(range(*spec["pos"]))
+        pose_columns.setdefault(spec.get("rot_key", spec["key"]), set()).update(range(*spec["rot"]))
+    elif states:
+        joints = max(states, key=lambda f: sum(bool(f.names and JOINT_NAME.search(f.name(c))) for c in range(f.width)))
+        pose_columns[joints.key] = guess_kinematics(p, layout, joints, arm, Path(model) if model else None)
+    else:
+        p.decide.append("pose: no numeric observation feature; point pose (or kinematics) at the end-effector pose")
+    guess_grippers(p, layout, arm, pose_columns)
+    texts = layout.texts or ["CHANGE_ME"]
+    p.set(
+        "instruction_keys",
+        texts,
+        "LeRobot's task of each episode"
+        if layout.format == "lerobot"
+        else ("text features named instruction/language" if layout.texts else "no text feature found"),
+    )
+    p.decide.append(
+        "base_axes: the base frame is taken to be +x forward, +y left, +z up; if the robot's is not, set "
+        "base_axes (a known motion must read right in the language-actions of lap inspect --entry)"
+    )
+    guess_target(p, layout)
+    entry_name = name or _entry_name(layout.path)
+    episodes = _try(entry_name, p, layout)
+    if episodes:
+        guess_alignment(p, episodes)
+        episodes = _try(entry_name, p, layout)
+        travel = [100 * float(np.linalg.norm(np.diff(ep.ee_pos, axis=0), axis=1).sum()) for ep in episodes]
+        p.checks.append(
+            f"{len(episodes)} of {len(layout.raws)} sampled episodes standardize; the end effector travels "
+            f"{min(travel):.0f}-{max(travel):.0f} cm per episode"
+        )
+    p.fields = {"name": entry_name, **p.fields}
+    return p
+
+
+def _entry_name(path: Path) -> str:
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", path.resolve().name).strip("_.-") or "my_dataset"
+    return name if re.match(NAME_PATTERN, name) else f"d_{name}"
+
+
+def _flow(value: Any) -> str:
+    text = yaml.safe_dump(value, default_flow_style=True, width=10**6, sort_keys=False).strip()
+    return text.removesuffix("...").strip()
+
+
+def render(p: Proposal, path: str | Path) -> str:
+    """The proposal as YAML: the entry under its name, evidence as comments, then what to decide and check."""
+    fields = dict(p.fields)
+    name = fields.pop("name")
+    lines = [
+        f"# Proposed standardization entry for {path}",
+        "# Paste it under `data: entries:` in params.yaml; each comment is the evidence of its guess.",
+        f"{name}:",
+    ]
+    for key in sorted(fields, key=_FIELD_ORDER.index):
+        value, why = fields[key], p.why.get(key, "")
+        if isinstance(value, dict):
+            lines.append(f"  {key}:{'  # ' + why if why else ''}")
+            lines.extend(f"    {k}: {_flow(v)}" for k, v in value.items())
+        else:
+            lines.append(f"  {key}: {_flow(value)}{'  # ' + why if why else ''}")
+    lines.append("# DECIDE (the data cannot tell):")
+    lines.extend(f"#   - {item}" for item in p.decide)
+    lines.append("# CHECKED on the sampled episodes:")
+    lines.extend(f"#   - {item}" for item in p.checks)
+    lines += [
+        "# Then read it through a mixture (data: mixtures:), e.g.",
+        f"#   {name}: [{{name: {name}, path: {path}, entry: {name}}}]",
+        f"# and look at its language-actions: lap inspect {path} --entry {name} --params params.yaml",
+    ]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,104 @@
+"""The `sim` section: robosuite demonstrations (the embedded default's data), demonstrator noise, and the
+closed-loop trials of `lap sim eval`; embodiment and task names are checked against lap/sim's catalogue."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from lap.sections import FieldError, Section
+from lap.sim.embodiments import EMBODIMENTS
+from lap.sim.tasks import TASKS
+
+
+def check_arms_and_tasks(section: Section, arm_fields: tuple[str, str], *, what: str) -> None:
+    """The two embodiment lists of `section` (arm_fields) and its `tasks` name catalogue entries
+    (lap/sim/embodiments.py, lap/sim/tasks.py), and no arm is in both lists (`what` names the two roles)."""
+    for field in arm_fields:
+        for name in getattr(section, field):
+            if name not in EMBODIMENTS:
+                raise FieldError(field, f"unknown embodiment {name!r}; known: {', '.join(EMBODIMENTS)}")
+    for name in section.tasks:
+        if name not in TASKS:
+            raise FieldError("tasks", f"unknown task {name!r}; known: {', '.join(TASKS)}")
+    both = set(getattr(section, arm_fields[0])) & set(getattr(section, arm_fields[1]))
+    if both:
+        raise FieldError(arm_fields[1], f"embodiments both {what}: {sorted(both)}")
+
+
+class ClosedLoopConfig(Section):
+    num_trials: int = Field(20, gt=0)
+    """Seeded trials per (embodiment, task)."""
+    actions_per_query: int = Field(4, gt=0)
+    """Actions of each predicted chunk executed before the policy is queried again (reference: 8 of 16; 4 doubles
+    the tiny LAP's success on the seen arm, docs/results.md)."""
+    time_limit_s: float | None = Field(None, gt=0)
+    """Simulated seconds before a trial counts as failed. None: the task's own (lift 10, stack and pick_place 16)."""
+    seed: int = Field(1000, ge=0)
+    """Trial i starts from seed + i; apart from the demonstrations' seeds, equal for every policy."""
+    num_videos: int = Field(2, ge=0)
+    """Trials per (embodiment, task) saved as mp4 when a video directory is given."""
+    render: bool = True
+    """Render the cameras; false gives observations without images (for policies that do not look)."""
+
+
+class DemoNoiseConfig(Section):
+    """Demonstrator noise of the training arms' recordings (DART, Laskey et al. 2017; lap/sim/noise.py draws it): the
+    expert's targets are sent with a smooth random offset while the recorded action stays the expert's own
+    target, so the data shows how to get back to the expert's path. 0 (the default) records the plain expert."""
+
+    translation_m: float = Field(0.0, ge=0, le=0.05)
+    """Stationary std of the position offset per axis, m."""
+    rotation_deg: float = Field(0.0, ge=0, le=20)
+    """Stationary std of the rotation offset per axis (a rotation vector in the gripper frame), degrees."""
+    correlation_s: float = Field(0.5, gt=0)
+    """Correlation time of the offsets (an Ornstein-Uhlenbeck process), s."""
+
+    @property
+    def enabled(self) -> bool:
+        return self.translation_m > 0 or self.rotation_deg > 0
+
+
+class SimConfig(Section):
+    out_dir: str = "data/sim"
+    """One LeRobot v3.0 dataset per (embodiment, task), <out_dir>/<embodiment>__<task>/, and manifest.json."""
+    training_embodiments: tuple[str, ...] = ("panda", "sawyer", "iiwa")
+    """Arms whose demonstrations are training data (lap/sim/embodiments.py)."""
+    held_out_embodiments: tuple[str, ...] = ("ur5e", "kinova3", "custom_panda")
+    """Arms recorded as held out (meta/lap.json held_out: true): evaluation and fine-tuning data only."""
+    tasks: tuple[str, ...] = ("lift", "stack", "pick_place")
+    """Tasks recorded on every arm (lap/sim/tasks.py)."""
+    training_episodes: int = Field(6, ge=0)
+    """Successful demonstrations per (training arm, task)."""
+    held_out_episodes: int = Field(2, ge=0)
+    """Successful demonstrations per (held-out arm, task)."""
+    image_size: int = Field(64, ge=8)
+    """Camera images are image_size x image_size (64: the CPU presets)."""
+    fps: int = Field(10, gt=0)
+    """Control and recording rate; must divide the 500 Hz physics rate."""
+    seed: int = 0
+    """Seed of every demonstration (placement, joint noise, expert style, instruction)."""
+    max_failure_rate: float = Field(0.2, ge=0, lt=1)
+    """Expert failures (discarded, counted in the manifest) a block may have, as a fraction of its attempts (rounded
+    up to whole episodes); more fail the stage."""
+    demo_noise: DemoNoiseConfig = DemoNoiseConfig()
+    """Demonstrator noise on the training arms' recordings (held-out arms are recorded clean: they are the
+    evaluation and fine-tuning data)."""
+    executor: Literal["ray", "local"] = "ray"
+    """ray: one Ray task per (embodiment, task) block (the cluster when RAY_ADDRESS is set); local: this process."""
+    num_cpus: int | None = Field(None, ge=1)
+    """CPUs of the local Ray instance; None: every core. Ignored when RAY_ADDRESS is set."""
+    progress: bool = True
+    """Show a progress bar over blocks."""
+    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    """`lap sim eval` and the closed-loop evaluation."""
+
+    @model_validator(mode="after")
+    def _known_names(self) -> SimConfig:
+        check_arms_and_tasks(self, ("training_embodiments", "held_out_embodiments"), what="training and held out")
+        if self.image_size % 2:
+            raise FieldError("image_size", f"image_size must be even (video), got {self.image_size}")
+        if 500 % self.fps:
+            raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
+        return self
