@@ -43,6 +43,18 @@ def entry_point(logger: logging.Logger) -> Callable[[Main], Callable[[list[str] 
     return decorate
 
 
+def stage_main(
+    stage: str, doc: str | None, run: Callable[[Params], Any], logger: logging.Logger, **parser_options: Any
+) -> Callable[[list[str] | None], int]:
+    """The `main` of a stage whose command line is stage_parser's alone: parse, read the params, `run(params)`."""
+
+    @entry_point(logger)
+    def main(argv: list[str] | None = None) -> None:
+        run(stage_params(stage_parser(stage, doc, **parser_options).parse_args(argv))[0])
+
+    return main
+
+
 def stage_parser(
     stage: str, doc: str | None, *, executors: Sequence[str] | None = ("ray", "local"), num_cpus: bool = False
 ) -> argparse.ArgumentParser:

@@ -13,7 +13,7 @@ import sys
 
 from lap.config import Params
 from lap.data.fetch import run_fetch, summarize
-from pipelines._stage import entry_point, stage_params, stage_parser
+from pipelines._stage import stage_main
 
 logger = logging.getLogger("pipelines.fetch")
 
@@ -25,11 +25,8 @@ def run(params: Params) -> dict:
     return manifest
 
 
-@entry_point(logger)  # a FetchError is a ValueError: it exits 2 with the source, file and reason
-def main(argv: list[str] | None = None) -> None:
-    args = stage_parser("fetch", __doc__, executors=None).parse_args(argv)
-    run(stage_params(args)[0])
-
+# A FetchError is a ValueError: it exits 2 with the source, file and reason.
+main = stage_main("fetch", __doc__, run, logger, executors=None)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -18,7 +18,7 @@ from lap.config import Params
 from lap.data.shards.build import build_shards
 from lap.data.shards.report import summary
 from lap.data.shards.tokenizers import bpe_trainer
-from pipelines._stage import entry_point, stage_params, stage_parser
+from pipelines._stage import stage_main
 
 logger = logging.getLogger("pipelines.shards")
 
@@ -33,11 +33,7 @@ def run(params: Params) -> dict[str, Any]:
     return manifest
 
 
-@entry_point(logger)
-def main(argv: list[str] | None = None) -> None:
-    args = stage_parser("shards", __doc__, num_cpus=True).parse_args(argv)
-    run(stage_params(args)[0])
-
+main = stage_main("shards", __doc__, run, logger, num_cpus=True)
 
 if __name__ == "__main__":
     sys.exit(main())

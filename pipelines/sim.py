@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import Params, SimConfig
-from pipelines._stage import entry_point, stage_params, stage_parser
+from pipelines._stage import stage_main
 
 logger = logging.getLogger("pipelines.sim")
 
@@ -164,11 +164,7 @@ def run(params: Params) -> dict[str, Any]:
     return manifest
 
 
-@entry_point(logger)
-def main(argv: list[str] | None = None) -> None:
-    args = stage_parser("sim", __doc__, num_cpus=True).parse_args(argv)
-    run(stage_params(args)[0])
-
+main = stage_main("sim", __doc__, run, logger, num_cpus=True)
 
 if __name__ == "__main__":
     sys.exit(main())
