@@ -20,40 +20,40 @@ from lap.types import ACTION_DIM, STATE_DIM, LASample
 # --------------------------------------------------------------------------------------------------
 
 
-def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
-    """uint8 [h, w, 3] -> [size, size, 3]: aspect kept (bilinear), centred on black (reference image_utils)."""
+def _padded(image: np.ndarray, size: int) -> Image.Image:
+    """The PIL picture of uint8 [h, w, 3] resized to fit size x size (aspect kept, bilinear), centred on black."""
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"image: expected uint8 [H, W, 3], got {image.dtype} {list(image.shape)}")
     h, w = image.shape[:2]
+    picture = Image.fromarray(image)
     if (h, w) == (size, size):
-        return image
+        return picture
     ratio = max(w / size, h / size)
     new_w, new_h = max(1, int(w / ratio)), max(1, int(h / ratio))
-    resized = Image.fromarray(image).resize((new_w, new_h), Image.BILINEAR)
+    resized = picture.resize((new_w, new_h), Image.BILINEAR)
     canvas = Image.new("RGB", (size, size))
     canvas.paste(resized, ((size - new_w) // 2, (size - new_h) // 2))
-    return np.asarray(canvas)
+    return canvas
+
+
+def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
+    """uint8 [h, w, 3] -> [size, size, 3]: aspect kept (bilinear), centred on black (reference image_utils)."""
+    if image.shape[:2] == (size, size) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
+        return image
+    return np.asarray(_padded(image, size))
 
 
 def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
+    return _jpeg(Image.fromarray(image), quality)
 
 
 def resize_and_encode(image: np.ndarray, size: int, quality: int) -> bytes:
     """encode_jpeg(resize_with_pad(image, size), quality), byte for byte, without the pixels' trip back to
     numpy in between (a fifth of the shard builder's per-row image work, benchmarks/shards.py)."""
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image: expected uint8 [H, W, 3], got {image.dtype} {list(image.shape)}")
-    h, w = image.shape[:2]
-    picture = Image.fromarray(image)
-    if (h, w) != (size, size):
-        ratio = max(w / size, h / size)
-        new_w, new_h = max(1, int(w / ratio)), max(1, int(h / ratio))
-        resized = picture.resize((new_w, new_h), Image.BILINEAR)
-        picture = Image.new("RGB", (size, size))
-        picture.paste(resized, ((size - new_w) // 2, (size - new_h) // 2))
+    return _jpeg(_padded(image, size), quality)
+
+
+def _jpeg(picture: Image.Image, quality: int) -> bytes:
     buf = io.BytesIO()
     picture.save(buf, format="JPEG", quality=quality)
     return buf.getvalue()
