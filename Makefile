@@ -28,7 +28,7 @@ install: $(STAMP)
 
 ## run: the main job on the embedded default: `dvc repro` of every stage in dvc.yaml
 ##      PROFILE=NAME runs a profile of params.yaml as a DVC experiment (`lap config profile` lists them)
-##      and copies its metric files, dvc.lock, params.yaml and report to results/NAME/
+##      and copies its metric files, dvc.lock, params.yaml and report (report.md, figures) to results/NAME/
 run: install
 	$(VENV)/bin/lap config check --quiet $(if $(PROFILE),--profile $(PROFILE)) params.yaml
 	@start=$$(date +%s); \
@@ -36,7 +36,8 @@ run: install
 	status=$$?; echo "pipeline: $$(( ($$(date +%s) - start) / 60 )) min $$(( ($$(date +%s) - start) % 60 )) s (each stage's time: the report, Where the time went)"; \
 	exit $$status
 	@$(if $(PROFILE),rm -rf results/$(PROFILE) && mkdir -p results/$(PROFILE) && git rev-parse HEAD > results/$(PROFILE)/commit && \
-	    for f in dvc.lock params.yaml outputs/evaluate/metrics.json outputs/pretrain/metrics outputs/finetune/metrics outputs/report; do \
+	    for f in dvc.lock params.yaml outputs/evaluate/metrics.json outputs/pretrain/metrics outputs/finetune/metrics \
+	        outputs/report/report.md outputs/report/figures outputs/report/manifest.json; do \
 	        if [ -e $$f ]; then cp -r --parents $$f results/$(PROFILE)/; fi; done && \
 	    echo "metric files: $(CURDIR)/results/$(PROFILE)/ (the profile's dvc.lock, params.yaml, metrics and report; commit them)")
 	@awk -F'|' '/^## Comparison of methods/{f=1;next} /^## /{f=0} f && /^\|/{print "|"$$2"|"$$4"|"$$5"|"$$7"|"$$8"|"$$13"|"}' \

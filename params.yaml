@@ -91,6 +91,9 @@ data:
   mixtures:
     sim:                        # the embedded default: the simulator's arms (held-out arms -> eval shards)
       - {name: sim, path: data/sim, entry: sim, weight: 1.0}
+    sim-tasks:                  # the same arms, one source per task: with balance_weights false each task gets an
+      - {name: sim_lift, path: "data/sim/*__lift", entry: sim, weight: 1.0}     # equal share of the training rows
+      - {name: sim_stack, path: "data/sim/*__stack", entry: sim, weight: 1.0}   # (the study profile: lift and stack)
     full-oxe:                   # the paper's mixture (reference oxe_magic_soup); fetch the sources into data/raw
       - {name: bc_z, path: data/raw/bc_z, entry: bc_z, weight: 0.05}
       - {name: fractal20220817_data, path: data/raw/fractal20220817_data, entry: fractal20220817_data, weight: 1.0}
@@ -470,6 +473,9 @@ profiles:
     set:
       sim.held_out_embodiments: [ur5e, kinova3, custom_panda, jaco, xarm7]
       sim.tasks: [lift, stack]
+      data.mixture: sim-tasks                    # lift and stack as two sources of equal share: by steps, stack was 63%
+      data.balance_weights: false                # of the rows (its episodes are 3x longer) and lift fell to 5/30
+      pretrain.num_steps: 3000                   # twice the default's: each task gets the default's 1,500 steps' share
       shards.vqa_fraction: 0.3                   # the motion-prediction VQA rows lap_cotrain reads (others skip them)
       pretrain.methods: [lap, pi05_fast, pi0, vla0, lap_cotrain]
       evaluate.methods: [lap, pi05_fast, pi0, vla0, lap_cotrain]

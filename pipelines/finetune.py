@@ -59,18 +59,9 @@ def finetune_job(
     )  # fmt: skip
 
 
-def run(
-    params: Params,
-    *,
-    method: str | None = None,
-    preset: str | None = None,
-    episodes: int | None = None,
-    embodiment: str | None = None,
-    mixture: str | None = None,
-    checkpoint: Path | None = None,
-    out: Path | None = None,
-    base: Path | None = None,
-) -> dict[str, Any]:
+def run(params: Params, *, method: str | None = None, preset: str | None = None, episodes: int | None = None,
+        embodiment: str | None = None, mixture: str | None = None, checkpoint: Path | None = None,
+        out: Path | None = None, base: Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Fine-tune the pre-trained `method` at `preset` (default: model.variant, model.preset; or `checkpoint`) on
     `episodes` demonstrations (default: finetune.num_episodes[0]) of a held-out `embodiment` (default:
     finetune.target_embodiment or the shards' first), or of your own `mixture` (default: finetune.mixture), and

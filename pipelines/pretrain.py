@@ -25,16 +25,8 @@ from pipelines._stage import entry_point, stage_params, stage_parser
 logger = logging.getLogger("pipelines.pretrain")
 
 
-def run(
-    params: Params,
-    *,
-    method: str | None = None,
-    preset: str | None = None,
-    run_key: str | None = None,
-    out: Path | None = None,
-    scaling: bool = False,
-    base: Path | None = None,
-) -> dict[str, Any]:
+def run(params: Params, *, method: str | None = None, preset: str | None = None, run_key: str | None = None,
+        out: Path | None = None, scaling: bool = False, base: Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Pre-train `method` (default: model.variant) at `preset` (default: model.preset) and write its manifest to
     `out` (default: <pretrain.out_dir>/<method>-<preset>.json); `scaling` trains pretrain.scaling_num_steps
     steps (the model-size study). Returns the manifest."""

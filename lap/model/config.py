@@ -19,17 +19,22 @@ from pydantic import Field, model_serializer, model_validator
 from lap.sections import FieldError, Section, deep_diff, deep_merge
 
 
-class DecoderConfig(Section):
-    """One Gemma decoder stack: the VLM's language model or the action expert."""
+class _Stack(Section):
+    """What a transformer stack of either kind declares: its width, layers, MLP and attention heads."""
 
     width: int = Field(gt=0)
     """Residual width D."""
     depth: int = Field(gt=0)
-    """Number of layers (the expert's must equal the VLM's: they share one attention per layer)."""
+    """Number of layers (a decoder expert's must equal the VLM's: they share one attention per layer)."""
     mlp_dim: int = Field(gt=0)
-    """Hidden width of the gated MLP."""
+    """Hidden width of the MLP (gated in a decoder)."""
     num_heads: int = Field(gt=0)
-    """Query heads."""
+    """Query heads; a vision tower's must divide its width."""
+
+
+class DecoderConfig(_Stack):
+    """One Gemma decoder stack: the VLM's language model or the action expert."""
+
     num_kv_heads: int = Field(gt=0)
     """Key/value heads (grouped-query attention); must divide num_heads."""
     head_dim: int = Field(gt=0)
@@ -48,21 +53,13 @@ class DecoderConfig(Section):
         return self
 
 
-class VisionConfig(Section):
-    """The SigLIP vision tower and how its patch grid becomes image tokens."""
+class VisionConfig(_Stack):
+    """The SigLIP vision tower (an encoder stack) and how its patch grid becomes image tokens."""
 
     image_size: int = Field(gt=0)
     """Square input size in pixels; the data side resizes every camera view to it."""
     patch_size: int = Field(gt=0)
     """Patch side in pixels; image_size must be a multiple."""
-    width: int = Field(gt=0)
-    """Residual width of the tower."""
-    depth: int = Field(gt=0)
-    """Number of encoder layers."""
-    mlp_dim: int = Field(gt=0)
-    """Hidden width of the encoder MLP."""
-    num_heads: int = Field(gt=0)
-    """Attention heads; must divide width."""
     pool: int = Field(1, gt=0)
     """Average-pool the patch grid by this factor before projecting (Gemma3: 4, so 896 px gives 256 tokens)."""
     keypoints: bool = False
