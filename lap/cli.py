@@ -10,17 +10,14 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from lap import config as config_mod
+from lap.logs import setup_logging
 
 if TYPE_CHECKING:
     from lap.serve.sim import ServedChunkPolicy
 
 
 def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        datefmt="%H:%M:%S",
-    )
+    setup_logging(logging.DEBUG if verbose else logging.INFO, datefmt="%H:%M:%S")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import ConfigError, Params, apply_overrides, load_params
+from lap.logs import setup_logging
 
 EXIT_BAD_INPUT = 2
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 Main = Callable[[list[str] | None], int | None]
 
@@ -82,7 +82,7 @@ def stage_parser(
 def stage_params(args: Any, section: str | None = None) -> tuple[Params, Path]:
     """The params file with --set, --executor and --num-cpus applied (the last two to `section`, by default the
     parser's stage), and the base directory. Also sets up logging, once per process."""
-    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
+    setup_logging()
     section = section or args.section
     params = load_params(args.params)
     flags = {"executor": getattr(args, "executor", None), "num_cpus": getattr(args, "num_cpus", None)}

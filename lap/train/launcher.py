@@ -17,14 +17,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from lap.logs import setup_logging
 from lap.train import loop, parallel
 from lap.train.checkpoint import TRAINER_STATE, TrainerState, policy_files
 from lap.train.job import TrainJob
 from lap.train.session import LocalSession, RaySession, complete_checkpoints
 
 log = logging.getLogger(__name__)
-
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +56,7 @@ def fit_local(job: TrainJob) -> Outcome:
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
     """The Ray Train worker entry point."""
-    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
+    setup_logging()
     job = TrainJob.model_validate(config)
     run_dir = job.run_dir if "://" not in job.train.ray.storage_path else None
     loop.train(job, ray_runtime(job), RaySession(run_dir))

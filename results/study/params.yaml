@@ -1,4 +1,4 @@
-# One section per pipeline stage; validated by lap/config.py (`lap config check`).
+# One section per pipeline stage; validated by lap/config.py and the section modules it gathers (`lap config check`).
 
 language_action:
   translation_step_cm: 1.0      # integer centimetres, as the reference
@@ -153,11 +153,20 @@ fetch:
   progress: true
 
 data:
-  mixture: sim                  # which entry of `mixtures` the stats and shards stages read
+  mixture: sim-tasks            # which entry of `mixtures` the stats and shards stages read
   mixtures:
     sim:                        # the embedded default: the simulator's arms (held-out arms -> eval shards)
     - name: sim
       path: data/sim
+      entry: sim
+      weight: 1.0
+    sim-tasks:                  # the same arms, one source per task: with balance_weights false each task gets an
+    - name: sim_lift
+      path: data/sim/*__lift
+      entry: sim
+      weight: 1.0
+    - name: sim_stack
+      path: data/sim/*__stack
       entry: sim
       weight: 1.0
     full-oxe:                   # the paper's mixture (reference oxe_magic_soup); fetch the sources into data/raw
@@ -227,7 +236,7 @@ data:
       entry: molmoact_dataset
       weight: 1.0
   entries: {}                   # your own standardization entries by name (docs/your-data.md; `lap inspect DIR --suggest`)
-  balance_weights: true         # weight x training steps, then normalized (reference)
+  balance_weights: false        # weight x training steps, then normalized (reference)
   action_horizon: 16            # H of the flow-matching chunk (the stats are taken over these chunks)
   held_out_embodiments: []      # besides episodes flagged held_out in meta/lap.json (the simulator's held-out arms)
   val_fraction: 0.025           # of the episodes, by a hash of the episode id
@@ -326,7 +335,6 @@ serve:
     - 1.0
     - 1.0
     - 1.5
-
 sim:
   out_dir: data/sim             # <embodiment>__<task>/ LeRobot v3.0 datasets + manifest.json
   training_embodiments:
@@ -454,7 +462,7 @@ pretrain:
   tokenizer_dir:                # null: <shards_dir>/tokenizers/text
   match_tokenizer_vocab: true   # CPU presets take the tokenizer's vocabulary size
   vlm_weights:                  # HF checkpoint dir the VLM starts from (e.g. paligemma-3b-pt-224); null: random
-  num_steps: 1500               # paper: 40,000
+  num_steps: 3000               # paper: 40,000
   global_batch_size: 32         # paper: 2048 (gradient accumulation fills the gap to micro x workers)
   micro_batch_size: 16          # per rank: 2 ranks x 16 = the global batch
   seed: 0
@@ -604,10 +612,6 @@ sweep:
         model.action_horizon:
         - 16
         - 32
-
-# Scheduled retraining (`lap retrain`, infra/schedule/): detect new data, rerun the pipeline, gate the new
-# model (challenger) against the registered champion, promote only when every criterion passes.
-# docs/retraining.md; each key is documented in lap/config.py (RetrainConfig).
 retrain:
   out_dir: outputs/retrain      # state.json, decision.json, decisions/<id>.json, retrain.lock
   lock_file:                    # null: <out_dir>/retrain.lock
@@ -675,6 +679,9 @@ profiles:
       sim.tasks:
       - lift
       - stack
+      data.mixture: sim-tasks                    # lift and stack as two sources of equal share: by steps, stack was 63%
+      data.balance_weights: false                # of the rows (its episodes are 3x longer) and lift fell to 5/30
+      pretrain.num_steps: 3000                   # twice the default's: each task gets the default's 1,500 steps' share
       shards.vqa_fraction: 0.3                   # the motion-prediction VQA rows lap_cotrain reads (others skip them)
       pretrain.methods:
       - lap
