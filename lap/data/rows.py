@@ -20,10 +20,14 @@ from lap.types import ACTION_DIM, STATE_DIM, LASample
 # --------------------------------------------------------------------------------------------------
 
 
-def _padded(image: np.ndarray, size: int) -> Image.Image:
-    """The PIL picture of uint8 [h, w, 3] resized to fit size x size (aspect kept, bilinear), centred on black."""
+def _check_rgb(image: np.ndarray) -> None:
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"image: expected uint8 [H, W, 3], got {image.dtype} {list(image.shape)}")
+
+
+def _padded(image: np.ndarray, size: int) -> Image.Image:
+    """The PIL picture of uint8 [h, w, 3] resized to fit size x size (aspect kept, bilinear), centred on black."""
+    _check_rgb(image)
     h, w = image.shape[:2]
     picture = Image.fromarray(image)
     if (h, w) == (size, size):
@@ -38,7 +42,8 @@ def _padded(image: np.ndarray, size: int) -> Image.Image:
 
 def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
     """uint8 [h, w, 3] -> [size, size, 3]: aspect kept (bilinear), centred on black (reference image_utils)."""
-    if image.shape[:2] == (size, size) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
+    _check_rgb(image)
+    if image.shape[:2] == (size, size):
         return image
     return np.asarray(_padded(image, size))
 
