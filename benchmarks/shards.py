@@ -122,7 +122,7 @@ def run_scale(base: Path, scale: int, args: argparse.Namespace) -> dict[str, flo
         "data_mb": data_bytes / 2**20,
         "bytes_per_row": data_bytes / rows,
         "seconds": seconds,
-        "stage_s": manifest["seconds"],
+        "stage_s": json.loads((out / "shards_metrics.json").read_text())["seconds"],  # beside the output
         "stats_s": stats_s,
         "rss": rss,
         "naive_rss": naive_rss,

@@ -399,6 +399,8 @@ def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: 
 @click.option("--export", "export_file", default=None, type=click.Path(dir_okay=False, path_type=Path),
               help="Also write the first standardized episode as an .npz track for `lap describe`.")  # fmt: skip
 @click.option("--verify", is_flag=True, help="Then read every episode, decoding every video frame and image.")
+@click.option("--write", "write_params", is_flag=True,
+              help="With --suggest: add the entry and a mixture of its name to --params (params.yaml).")  # fmt: skip
 def inspect_cmd(
     dataset_dir: Path,
     entry: str | None,
@@ -411,6 +413,7 @@ def inspect_cmd(
     model_file: Path | None,
     name: str | None,
     export_file: Path | None,
+    write_params: bool,
 ) -> None:
     """Print DATASET_DIR's schema, episodes, fps, instructions and first language-actions (RLDS or LeRobot);
     with --verify, decode every frame and list each episode that does not read (exit 2 if any); with --suggest,
@@ -422,8 +425,13 @@ def inspect_cmd(
         if suggest:
             from lap.data.readers.suggest import render, suggest_entry
 
-            click.echo(render(suggest_entry(dataset_dir, name=name, model=model_file), dataset_dir), nl=False)
+            proposal = suggest_entry(dataset_dir, name=name, model=model_file)
+            click.echo(render(proposal, dataset_dir), nl=False)
+            if write_params:
+                _write_proposal(proposal, dataset_dir, params_file or Path("params.yaml"))
             return
+        if write_params:
+            raise click.UsageError("--write needs --suggest")
         params = config_mod.load_params(params_file) if params_file else None
         for line in inspect_source(
             dataset_dir, entry=entry, split=split, num_instructions=num_instructions, num_actions=num_actions,
@@ -454,6 +462,22 @@ def inspect_cmd(
         failed = failed or bool(report.errors)
     if failed:
         sys.exit(2)
+
+
+def _write_proposal(proposal: Any, dataset_dir: Path, params_file: Path) -> None:
+    """`inspect --suggest --write`: the entry and its mixture added to params_file, checked like `lap config check`."""
+    import yaml
+
+    from lap.data.readers.suggest import params_with_proposal
+    from lap.files import atomic_write_bytes
+
+    if not params_file.is_file():
+        raise ValueError(f"{params_file}: no such params file to write the entry into (--params)")
+    text = params_with_proposal(params_file.read_text(), proposal, dataset_dir, str(params_file))
+    config_mod.validate_params(yaml.safe_load(text), source=str(params_file))
+    atomic_write_bytes(params_file, text.encode())
+    name = proposal.fields["name"]
+    click.echo(f"wrote data.entries.{name} and data.mixtures.{name} to {params_file} (the rest of it unchanged)")
 
 
 @main.command("fetch")

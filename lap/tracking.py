@@ -224,6 +224,22 @@ def set_terminated(cfg: TrackingConfig, run_id: str, status: str = "FINISHED", b
     make_client(cfg, base_dir).set_terminated(run_id, status)
 
 
+def unlogged(client: MlflowClient, run_id: str, metrics: Sequence[Any]) -> list[Any]:
+    """The mlflow Metrics whose (key, step) the run does not hold yet, so that a rerun of a stage that reuses its
+    run (same run key) logs nothing twice."""
+    held = client.get_run(run_id).data.metrics  # the keys with any value
+    steps: dict[str, dict[int, float]] = {}
+    for key in {m.key for m in metrics} & set(held):
+        steps[key] = {h.step: h.value for h in client.get_metric_history(run_id, key)}
+    fresh = [m for m in metrics if m.step not in steps.get(m.key, {})]
+    changed = [m.key for m in metrics if steps.get(m.key, {}).get(m.step, m.value) != m.value]
+    if changed:
+        log.warning("MLflow run %s keeps its earlier values of %s (this rerun computed others)", run_id, changed[:5])
+    if len(fresh) < len(metrics):
+        log.info("MLflow run %s already holds %d of these metrics: not logged twice", run_id, len(metrics) - len(fresh))
+    return fresh
+
+
 # -- the worker side ----------------------------------------------------------------------------------
 
 

@@ -26,7 +26,7 @@ from pydantic import BaseModel
 from lap.config import TrackingConfig
 from lap.eval.report import PARENT_ROLE, ROLE_TAG
 from lap.eval.runs import CheckpointRef
-from lap.tracking import create_run, flatten_params, make_client, run_name, run_tags
+from lap.tracking import create_run, flatten_params, make_client, run_name, run_tags, unlogged
 
 logger = logging.getLogger(__name__)
 
@@ -88,13 +88,14 @@ class EvalRuns:
     def log(
         self, run_id: str | None, metrics: Mapping[str, float], files: Sequence[Path] = (), folder: str | None = None
     ) -> None:
-        """Metrics (step 0) and files or directories (a directory's contents go under `folder` or its name)."""
+        """Metrics (step 0; those the run already holds, from an earlier run of the same key, are not logged
+        again) and files or directories (a directory's contents go under `folder` or its name)."""
         if self.client is None or run_id is None:
             return
         from mlflow.entities import Metric
 
         now_ms = int(time.time() * 1000)
-        batch = [Metric(k, float(v), now_ms, 0) for k, v in metrics.items()]
+        batch = unlogged(self.client, run_id, [Metric(k, float(v), now_ms, 0) for k, v in metrics.items()])
         for i in range(0, len(batch), 1000):  # MLflow's batch limit
             self.client.log_batch(run_id, metrics=batch[i : i + 1000])
         for path in files:

@@ -13,6 +13,7 @@ ServerClosedError with the close code and reason.
 from __future__ import annotations
 
 import dataclasses
+import http.client
 import logging
 import time
 import urllib.error
@@ -62,7 +63,7 @@ def healthz(url: str, *, timeout_s: float = 5.0) -> bool:
     try:
         with urllib.request.urlopen(healthz_url(url), timeout=timeout_s) as reply:  # noqa: S310 (http(s) only)
             return reply.status == 200
-    except (urllib.error.URLError, OSError):
+    except (urllib.error.URLError, OSError, http.client.HTTPException):  # HTTPException: not an HTTP server
         return False
 
 
@@ -83,6 +84,12 @@ class PolicyClient:
         headers = {"Authorization": f"Bearer {token}"} if token else None
         self._ws = self._connect(headers, connect_timeout_s, int(max_message_mb * 2**20))
         self.metadata: dict[str, Any] = self._receive()
+        if not isinstance(self.metadata, dict):
+            self._ws.close()
+            raise ServeError(
+                f"{self.url}: expected the policy server's metadata (a map) first, got {type(self.metadata).__name__}",
+                kind="internal",
+            )
 
     def _connect(self, headers: dict[str, str] | None, timeout_s: float, max_size: int) -> ClientConnection:
         deadline, waited = time.monotonic() + timeout_s, False
@@ -94,6 +101,12 @@ class PolicyClient:
                 body = exc.response.body.decode(errors="replace").strip() if exc.response.body else ""
                 raise ServeError(f"{self.url} refused the connection: HTTP {status} {body}",
                                  kind=_REFUSALS.get(status, "internal")) from None  # fmt: skip
+            except websockets.InvalidHandshake as exc:  # a plain TCP or HTTP port, not a websocket server
+                raise ConnectionError(f"{self.url} is not a websocket policy server: {exc}") from None
+            except websockets.ConnectionClosed:
+                raise ConnectionError(
+                    f"{self.url} is not a websocket policy server: it closed the connection during the handshake"
+                ) from None
             except OSError as exc:
                 if time.monotonic() >= deadline:
                     raise ConnectionError(f"no policy server at {self.url} after {timeout_s:g} s: {exc}") from None

@@ -301,6 +301,11 @@ class LapPolicy:
                 variant = self.model.config.variant
                 if q.decode_text and variant not in TEXT_VARIANTS:
                     raise RequestError(f"decode_text: variant {variant!r} has no language-action text to decode")
+                if q.decode_text and not (self.cfg.decode_text or self.cfg.allow_request_decode_text):
+                    raise RequestError(
+                        "decode_text: this server does not decode text on request (serve.decode_text and "
+                        "serve.allow_request_decode_text are false)"
+                    )
                 batches.append(self.to_batch(q))
                 queries.append(q)
                 slots.append(i)

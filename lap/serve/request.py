@@ -47,6 +47,9 @@ safety limit. Where the arm may go is serve.safety's workspace box, applied to t
 ROT6D_TOLERANCE = 1e-2
 """Largest entry of |C^T C - I| for the state's rotation columns C = [r1 r2] (3 x 2). Columns from float32 poses
 are off by ~1e-7 and from poses rounded to 3 decimals by ~2e-3; all-zero or scaled columns are off by ~1."""
+GRIPPER_TOLERANCE = 0.1
+"""Slack on the state's gripper range [0, 1] (1 = open): openings normalized by a nominal stroke (LIBERO's
+qpos / 0.04) come out a little past 1 or below 0; 7.5 or 1e30 is a units or column error."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -112,7 +115,8 @@ def _state(value: Any) -> np.ndarray:
 
 
 def _check_pose(state: np.ndarray) -> None:
-    """The position is in metres and the rotation columns are orthonormal (ROT6D_TOLERANCE)."""
+    """The position is in metres, the rotation columns are orthonormal (ROT6D_TOLERANCE) and the gripper lies in
+    [0, 1] (GRIPPER_TOLERANCE)."""
     far = np.abs(state[:3]) > MAX_STATE_POSITION_M
     if far.any():
         k = int(np.argmax(far))
@@ -126,6 +130,12 @@ def _check_pose(state: np.ndarray) -> None:
         raise RequestError(
             f"observation/state: rotation part (indices 3-8, the first two columns of R) is not orthonormal: "
             f"max|C^T C - I| = {error:.3g} > {ROT6D_TOLERANCE:g}"
+        )
+    gripper = state[9]
+    if not -GRIPPER_TOLERANCE <= gripper <= 1 + GRIPPER_TOLERANCE:
+        raise RequestError(
+            f"observation/state: gripper {gripper:.4g} at index 9 is outside [0, 1] (1 = open, 0 = closed; "
+            f"accepted {-GRIPPER_TOLERANCE:g} .. {1 + GRIPPER_TOLERANCE:g})"
         )
 
 

@@ -13,11 +13,20 @@ start); with one every websocket handshake must carry `Authorization: Bearer <to
 (message too big); at most max_clients connections (HTTP 503 beyond). GET /healthz answers 200
 "OK" without a token (it reveals nothing). Nothing received is unpickled.
 
-Slots cannot be held by clients that do nothing: a connection with no request for idle_timeout_s
-is closed (and its slot freed before the close handshake); one that does not answer a ping within
-keepalive_s is dropped; a TCP connection gets handshake_timeout_s to finish its handshake, and at
-most max_pending_handshakes may be in progress (one more drops the oldest), so silent sockets
-neither hold slots nor starve a real client, whose handshake takes milliseconds.
+Slots cannot be held by clients that do nothing useful: a connection with no valid request (one not
+answered with bad_request) for idle_timeout_s is closed (and its slot freed before the close
+handshake), so junk frames do not keep it open; max_invalid_requests bad requests in a row close it
+with 1008; at max_clients, a new client takes the slot of the connection whose last request was
+invalid (the one longest without a valid request) instead of getting 503; one that does not answer a
+ping within keepalive_s is dropped; a TCP connection gets handshake_timeout_s to finish its
+handshake, and at most max_pending_handshakes may be in progress (one more drops the oldest), so
+silent sockets neither hold slots nor starve a real client, whose handshake takes milliseconds.
+
+Work nobody reads is not done: a request whose connection closes while it waits for the policy thread
+is skipped (one already running finishes, its answer dropped). Each connection holds at most
+max_queued_frames received frames (websockets' max_queue; then TCP back-pressure), so received data
+is bounded by about max_clients x (max_queued_frames + 2) x max_message_mb. `--host ::` binds one
+dual-stack socket (IPv6 and IPv4-mapped), as users expect of `::`.
 
 Timing added to each response: server_timing = {infer_ms (policy thread), queue_ms (waiting for the
 thread or a batch), batch_size, prev_total_ms (the previous request's receive-to-sent time)}.
@@ -35,6 +44,7 @@ import ipaddress
 import logging
 import os
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -102,6 +112,15 @@ class _Job:
 
 
 @dataclasses.dataclass
+class _Client:
+    """What the server tracks of one open connection."""
+
+    ws: ServerConnection
+    last_valid: float  # time.monotonic() of the last valid request (or of the opening)
+    invalid_streak: int = 0  # bad_request answers since the last valid request
+
+
+@dataclasses.dataclass
 class ServerStats:
     """Counters since start (read from other threads for logs and tests)."""
 
@@ -109,6 +128,20 @@ class ServerStats:
     requests: int = 0
     errors: int = 0
     batches: int = 0
+    abandoned: int = 0  # requests skipped because their connection closed before the policy ran them
+    evicted: int = 0  # connections closed to make room for a new client
+
+
+def dual_stack_socket(host: str, port: int) -> socket.socket | None:
+    """A listening socket on [::]:port that accepts IPv4 too, when `host` is the IPv6 wildcard and the system
+    supports it (asyncio would set IPV6_V6ONLY on it: ws://127.0.0.1 would be refused); None otherwise."""
+    try:
+        wildcard = ipaddress.ip_address(host.strip("[]")) == ipaddress.IPv6Address("::")
+    except ValueError:
+        return None
+    if not wildcard or not socket.has_dualstack_ipv6():
+        return None
+    return socket.create_server(("::", port), family=socket.AF_INET6, dualstack_ipv6=True)
 
 
 class _Connection(ServerConnection):
@@ -134,7 +167,8 @@ class PolicyServer:
         check_exposure(cfg.host, token, cfg)
         self.policy, self.cfg, self._token = policy, cfg, token
         self.stats = ServerStats()
-        self._num_open = 0
+        self._open: dict[ServerConnection, _Client] = {}  # websocket connections holding a slot
+        self._closing: set[asyncio.Task] = set()  # close handshakes of evicted connections
         self._pending: dict[_Connection, None] = {}  # handshakes in progress, oldest first
         self._batched = cfg.max_batch_size > 1 and callable(getattr(policy, "infer_batch", None))
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lap-policy")
@@ -161,13 +195,16 @@ class PolicyServer:
             log.info("warm-up inference took %.0f ms", 1000 * (time.perf_counter() - start))
         queue: asyncio.Queue[_Job] = asyncio.Queue()
         worker = asyncio.create_task(self._worker(queue))
+        sock = dual_stack_socket(self.cfg.host, self.cfg.port)
         try:
             async with serve(
                 lambda ws: self._handler(ws, queue),
-                self.cfg.host,
-                self.cfg.port,
+                None if sock else self.cfg.host,
+                None if sock else self.cfg.port,
+                sock=sock,
                 process_request=self._process_request,
                 max_size=self.max_message_bytes,
+                max_queue=self.cfg.max_queued_frames,
                 compression=None,
                 open_timeout=self.cfg.handshake_timeout_s,
                 close_timeout=self.cfg.handshake_timeout_s,
@@ -177,6 +214,12 @@ class PolicyServer:
             ) as server:
                 host, port = server.sockets[0].getsockname()[:2]
                 log.info("serving on %s (auth %s)", ws_url(host, port), "on" if self._token else "off")
+                if self._token is None and not is_loopback(self.cfg.host):
+                    log.warning(
+                        "serving on %s WITHOUT A TOKEN (serve.allow_remote_without_token): anyone on the network "
+                        "who can reach this port can drive the robot; set $%s to require one",
+                        ws_url(host, port), self.cfg.token_env,
+                    )  # fmt: skip
                 if ready is not None:
                     ready(host, port)
                 await (stop.wait() if stop is not None else server.serve_forever())
@@ -208,11 +251,29 @@ class PolicyServer:
                 response = connection.respond(http.HTTPStatus.UNAUTHORIZED, "unauthorized: missing or wrong token\n")
                 response.headers["WWW-Authenticate"] = "Bearer"
                 return response
-        if self._num_open >= self.cfg.max_clients:
+        if len(self._open) >= self.cfg.max_clients and not self._evict_one(connection):
             return connection.respond(
                 http.HTTPStatus.SERVICE_UNAVAILABLE, f"overloaded: {self.cfg.max_clients} clients connected\n"
             )
         return None
+
+    def _evict_one(self, newcomer: ServerConnection) -> bool:
+        """Free the slot of the connection whose last request was invalid and that has gone longest without a
+        valid one (close 1008); False when every connection's last request was valid (or it sent none yet)."""
+        unproven = [c for c in self._open.values() if c.invalid_streak > 0]
+        if not unproven:
+            return False
+        victim = min(unproven, key=lambda c: c.last_valid)
+        del self._open[victim.ws]
+        self.stats.evicted += 1
+        log.warning("closing %s (its last %d requests were invalid) to serve %s", victim.ws.remote_address,
+                    victim.invalid_streak, newcomer.remote_address)  # fmt: skip
+        task = asyncio.get_running_loop().create_task(
+            victim.ws.close(1008, f"closed for a new client: the last {victim.invalid_streak} requests were invalid")
+        )
+        self._closing.add(task)
+        task.add_done_callback(self._closing.discard)
+        return True
 
     def _handshake_started(self, connection: _Connection) -> None:
         self._pending[connection] = None
@@ -225,55 +286,90 @@ class PolicyServer:
     # -- websocket side ---------------------------------------------------------------------------
 
     async def _handler(self, ws: ServerConnection, queue: asyncio.Queue[_Job]) -> None:
-        self._num_open += 1
+        client = self._open[ws] = _Client(ws, time.monotonic())
         self.stats.connections += 1
         log.info("connection from %s opened", ws.remote_address)
-        idle = False
+        closed = asyncio.ensure_future(ws.wait_closed())
+        close: tuple[int, str] | None = None
         try:
             await ws.send(pack(self._metadata))
             prev_total = None
-            while True:
+            while (close := self._close_reason(client)) is None:
                 try:
-                    async with asyncio.timeout(self.cfg.idle_timeout_s):
+                    async with asyncio.timeout(self._idle_left(client)):
                         frame = await ws.recv()
                 except TimeoutError:
-                    idle = True
-                    break
+                    continue  # _close_reason says it is idle
                 received = time.monotonic()
-                reply = await self._answer(frame, queue, prev_total)
+                answer = await self._answer(frame, queue, prev_total, closed)
+                if answer is None:
+                    log.info("connection from %s closed before its answer: dropped", ws.remote_address)
+                    break
+                reply, valid = answer
+                if valid:
+                    client.last_valid, client.invalid_streak = received, 0
+                else:
+                    client.invalid_streak += 1
                 await ws.send(reply)
                 prev_total = time.monotonic() - received
         except websockets.ConnectionClosed as exc:
             log.info("connection from %s closed: %s", ws.remote_address, exc)
         finally:
-            self._num_open -= 1  # before the close handshake: a silent peer must not hold the slot through it
-        if idle:
-            log.info("connection from %s idle for %g s: closing it", ws.remote_address, self.cfg.idle_timeout_s)
-            await ws.close(reason=f"idle for more than {self.cfg.idle_timeout_s:g} s")
+            self._open.pop(ws, None)  # before the close handshake: a silent peer must not hold the slot through it
+            closed.cancel()
+        if close is not None:
+            log.info("closing the connection from %s: %s", ws.remote_address, close[1])
+            await ws.close(*close)
 
-    async def _answer(self, frame: str | bytes, queue: asyncio.Queue[_Job], prev_total: float | None) -> bytes | str:
+    def _idle_left(self, client: _Client) -> float | None:
+        """Seconds until the connection counts as idle (no valid request for idle_timeout_s); None: never."""
+        if self.cfg.idle_timeout_s is None:
+            return None
+        return client.last_valid + self.cfg.idle_timeout_s - time.monotonic()
+
+    def _close_reason(self, client: _Client) -> tuple[int, str] | None:
+        """(close code, reason) when the connection has lost its slot: idle (junk frames do not count), too many
+        invalid requests in a row; None while it may go on. Checked before each read, so a client that always
+        has a frame queued cannot outrun the deadline."""
+        left = self._idle_left(client)
+        if left is not None and left <= 0:
+            return 1000, f"idle for more than {self.cfg.idle_timeout_s:g} s (no valid request)"
+        limit = self.cfg.max_invalid_requests
+        if limit is not None and client.invalid_streak >= limit:
+            return 1008, f"{client.invalid_streak} invalid requests in a row"
+        return None
+
+    async def _answer(
+        self, frame: str | bytes, queue: asyncio.Queue[_Job], prev_total: float | None, closed: asyncio.Future
+    ) -> tuple[bytes | str, bool] | None:
+        """(the reply, whether the request was valid: not a bad_request), or None when the connection closed
+        while the request waited (its job is cancelled: the worker skips it)."""
         self.stats.requests += 1
         try:
             if isinstance(frame, str):
                 raise ProtocolError("expected a binary msgpack frame, got a text frame")
             job = _Job(unpack(frame), asyncio.get_running_loop().create_future(), time.monotonic())
             await queue.put(job)
-            result, timing = await job.future
+            await asyncio.wait((job.future, closed), return_when=asyncio.FIRST_COMPLETED)
+            if not job.future.done():
+                job.future.cancel()
+                return None
+            result, timing = job.future.result()
             if isinstance(result, ServeError):
                 raise result
             if not isinstance(result, dict):
                 raise ServeError(f"the policy returned {type(result).__name__}, expected a dict", kind="internal")
             if prev_total is not None:
                 timing["prev_total_ms"] = round(prev_total * 1000.0, 3)
-            return pack({**result, "server_timing": timing})
+            return pack({**result, "server_timing": timing}), True
         except ServeError as exc:
             self.stats.errors += 1
             log.info("request failed (%s): %s", exc.kind, exc)
-            return error_text(exc.kind, str(exc))
+            return error_text(exc.kind, str(exc)), exc.kind != "bad_request"
         except TypeError as exc:  # a response value msgpack cannot carry
             self.stats.errors += 1
             log.exception("could not encode the response")
-            return error_text("internal", f"could not encode the response: {exc}")
+            return error_text("internal", f"could not encode the response: {exc}"), True
 
     async def _worker(self, queue: asyncio.Queue[_Job]) -> None:
         loop = asyncio.get_running_loop()
@@ -286,6 +382,11 @@ class PolicyServer:
                         jobs.append(await asyncio.wait_for(queue.get(), left))
                     except TimeoutError:
                         break
+            live = [j for j in jobs if not j.future.done()]  # a done future here: its client left, nobody reads it
+            self.stats.abandoned += len(jobs) - len(live)
+            if not live:
+                continue
+            jobs = live
             started = time.monotonic()
             try:
                 results = await loop.run_in_executor(self._executor, self._infer, [j.request for j in jobs])

@@ -14,9 +14,12 @@ Layout of a checkpoint directory (format lap.checkpoint/1):
     tokenizer/              the text tokenizer
     fast_tokenizer/         the FAST tokenizer (pi05_fast only)
 
-`load_policy` reads only the safetensors, JSON, YAML and tokenizer files (no pickle); the DCP state
-(whose metadata PyTorch pickles) is read only to resume training from checkpoints this code wrote.
-Atomic publication (tmp dir + rename, or Ray's upload) is the session's job (lap/train/session.py).
+`load_policy` reads only the safetensors, JSON, YAML and tokenizer files (no pickle). The DCP state
+(whose `.metadata` PyTorch pickles, and whose non-tensor entries it torch.saves) is read by `restore` through
+`safe_dcp()`'s reader and planner: a restricted unpickler that admits only DCP's own metadata classes, and
+torch.load(weights_only=True) for every entry; anything else is an UnsafeCheckpointError naming the file
+(docs/checkpoints.md, "What a resume trusts"). Atomic publication (tmp dir + rename, or Ray's upload) is the
+session's job (lap/train/session.py).
 """
 
 from __future__ import annotations
@@ -24,8 +27,10 @@ from __future__ import annotations
 import base64
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
+import pickle
 import random
 import shutil
 import warnings
@@ -36,6 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -214,6 +220,135 @@ def _save_tokenizer(tokenizer: Tokenizer, directory: Path) -> None:
 # -- resuming ----------------------------------------------------------------------------------------------
 
 
+class UnsafeCheckpointError(ValueError):
+    """A checkpoint file holds a pickle that would build something other than plain data (it could run code)."""
+
+
+_METADATA = ".metadata"
+_DCP_CLASSES = {
+    ("torch.distributed.checkpoint.metadata", name)
+    for name in (
+        "Metadata",
+        "MetadataIndex",
+        "StorageMeta",
+        "TensorStorageMetadata",
+        "BytesStorageMetadata",
+        "ChunkStorageMetadata",
+        "TensorProperties",
+        "_MEM_FORMAT_ENCODING",
+    )
+} | {
+    ("torch.distributed.checkpoint.filesystem", "_StorageInfo"),
+    ("torch.serialization", "_get_layout"),
+    ("torch", "Size"),
+    ("pathlib", "PosixPath"),  # StorageMeta.checkpoint_id
+    ("pathlib._local", "PosixPath"),  # its module from Python 3.13
+}
+"""The globals torch.distributed.checkpoint's FileSystemWriter pickles into `.metadata` (torch 2.x), besides dtypes."""
+
+
+class _MetadataUnpickler(pickle.Unpickler):
+    """Unpickles DCP metadata and nothing else: any other global (os.system, builtins.exec, ...) is refused."""
+
+    def __init__(self, file: Any, path: Path) -> None:
+        super().__init__(file)
+        self.path = path
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _DCP_CLASSES or (
+            module == "torch" and isinstance(getattr(torch, name, None), torch.dtype)
+        ):
+            return super().find_class(module, name)
+        raise UnsafeCheckpointError(
+            f"{self.path}: refusing to unpickle {module}.{name}: a DCP metadata file holds only "
+            "torch.distributed.checkpoint.metadata records, torch.Size and dtypes (the file was not written by "
+            "torch.distributed.checkpoint; do not resume from it)"
+        )
+
+
+def read_dcp_metadata(path: Path) -> Any:
+    """A DCP `.metadata` file, unpickled with only DCP's own classes allowed (UnsafeCheckpointError otherwise)."""
+    from torch.distributed.checkpoint.metadata import Metadata
+
+    try:
+        with open(path, "rb") as f:
+            metadata = _MetadataUnpickler(f, path).load()
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, KeyError, ValueError, TypeError) as exc:
+        if isinstance(exc, UnsafeCheckpointError):
+            raise
+        raise ValueError(f"{path}: cannot read the DCP metadata: {exc}") from None
+    if not isinstance(metadata, Metadata):
+        raise ValueError(f"{path}: expected torch.distributed.checkpoint Metadata, got {type(metadata).__name__}")
+    return metadata
+
+
+@functools.cache
+def safe_dcp() -> tuple[type, type]:
+    """(SafeReader, SafeLoadPlanner), built on first use so that importing this module does not import DCP.
+
+    SafeReader: a FileSystemReader whose metadata comes through the restricted unpickler (tensors it already
+    loads with torch.load(weights_only=True)). SafeLoadPlanner: a DefaultLoadPlanner that reads the non-tensor
+    entries (optimizer hyper-parameters, EMA step) with torch.load(weights_only=True), not a full unpickle."""
+    from torch.distributed.checkpoint import DefaultLoadPlanner, FileSystemReader
+    from torch.distributed.checkpoint._traverse import set_element
+    from torch.distributed.checkpoint.metadata import StorageMeta
+
+    class SafeReader(FileSystemReader):
+        refused: UnsafeCheckpointError | None = None  # DCP turns read_metadata's errors into its own
+
+        def read_metadata(self, *args: Any, **kwargs: Any) -> Any:
+            rank = kwargs.get("rank")
+            try:
+                metadata = read_dcp_metadata(Path(self.path) / (_METADATA if rank is None else f"__{rank}{_METADATA}"))
+            except UnsafeCheckpointError as exc:
+                self.refused = exc
+                raise
+            if getattr(metadata, "storage_meta", None) is None:
+                metadata.storage_meta = StorageMeta()
+            metadata.storage_meta.load_id = self.load_id
+            return metadata
+
+    class SafeLoadPlanner(DefaultLoadPlanner):
+        def __init__(self, directory: Path) -> None:
+            super().__init__()
+            self.directory = directory
+
+        def load_bytes(self, read_item: Any, value: Any) -> None:
+            fqn = read_item.dest_index.fqn
+            try:
+                obj = torch.load(value, weights_only=True)
+            except pickle.UnpicklingError as exc:
+                first = str(exc).strip().splitlines()[0]
+                raise UnsafeCheckpointError(
+                    f"{self.directory}: entry {fqn!r} is not plain data (refused by torch.load(weights_only=True): "
+                    f"{first}); do not resume from this checkpoint"
+                ) from None
+            if self.flatten_state_dict:
+                set_element(self.original_state_dict, self.mappings[fqn], obj)
+            else:
+                self.state_dict[fqn] = obj
+
+    return SafeReader, SafeLoadPlanner
+
+
+def load_train_state(train_state: dict[str, Any], directory: Path) -> None:
+    """Fill `train_state` in place from a DCP directory, with no code run from its files."""
+    from torch.distributed import checkpoint as dcp
+    from torch.distributed.checkpoint.api import CheckpointException
+
+    if (directory / _METADATA).is_file():  # a clear error before DCP's fallbacks and per-rank wrapping
+        read_dcp_metadata(directory / _METADATA)
+    reader_cls, planner_cls = safe_dcp()
+    reader = reader_cls(directory)
+    try:
+        dcp.load(train_state, storage_reader=reader, planner=planner_cls(directory))
+    except CheckpointException as exc:
+        refused = [error for error, _ in exc.failures.values() if isinstance(error, UnsafeCheckpointError)]
+        if reader.refused is not None or refused:
+            raise UnsafeCheckpointError(str(reader.refused or refused[0])) from None
+        raise
+
+
 def restore(
     directory: Path,
     *,
@@ -224,7 +359,6 @@ def restore(
     runtime: parallel.Runtime,
 ) -> TrainerState:
     """Load weights, optimizer, EMA, schedule and RNG from a checkpoint into the wrapped model (every rank)."""
-    from torch.distributed import checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import set_state_dict
 
     state = TrainerState.read(directory)
@@ -232,7 +366,7 @@ def restore(
         raise ValueError(f"{directory}: saved without EMA, but ema.enabled is true")
     train_state = _train_state(module, optimizer, ema)
     with _single_process_ok(runtime):
-        dcp.load(train_state, checkpoint_id=str(directory / TRAIN_STATE))
+        load_train_state(train_state, directory / TRAIN_STATE)
     set_state_dict(module, optimizer, model_state_dict=train_state["model"], optim_state_dict=train_state["optim"])
     if ema is not None:
         ema.load_state_dict(train_state["ema"])
@@ -243,12 +377,20 @@ def restore(
     return state
 
 
+def read_weights(path: Path) -> dict[str, torch.Tensor]:
+    """A safetensors file (no pickle: a JSON header and raw tensor bytes); a file of another format is refused."""
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable safetensors file: {exc}") from None
+
+
 def load_weights(module: nn.Module, directory: Path) -> None:
     """Initialize an unwrapped LapModel from a checkpoint's inference weights (fine-tuning starts here)."""
     path = Path(directory) / WEIGHTS
     if not path.is_file():
         raise ValueError(f"{path}: missing (not a lap checkpoint directory)")
-    missing, unexpected = module.load_state_dict(load_file(str(path)), strict=False)
+    missing, unexpected = module.load_state_dict(read_weights(path), strict=False)
     if missing or unexpected:
         raise ValueError(f"{path}: weights do not fit the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
 
@@ -335,9 +477,12 @@ def load_policy(ckpt_dir: str | Path, *, use_ema: bool = True, device: str | tor
     weights = ckpt_dir / (WEIGHTS if use_ema or not state.ema else RAW_WEIGHTS)
     if not weights.is_file():
         raise ValueError(f"{weights}: missing")
-    tokenizer = load_tokenizer(ckpt_dir / TOKENIZER)
+    try:
+        tokenizer = load_tokenizer(ckpt_dir / TOKENIZER)
+    except Exception as exc:  # the tokenizers library raises a bare Exception naming no file
+        raise ValueError(f"{ckpt_dir / TOKENIZER}: cannot read the tokenizer: {exc}") from None
     model = build_model(job.model, device="meta")
-    model.load_state_dict(load_file(str(weights)), strict=True, assign=True)
+    model.load_state_dict(read_weights(weights), strict=True, assign=True)
     model.to(device).eval()
     model.attach_tokenizer(tokenizer)
     fast_dir = ckpt_dir / FAST_TOKENIZER

@@ -11,7 +11,7 @@ becomes one pre-training job with run key <sweep key>-tNN. Executors:
 
 Each trial is a child of the parent run (tag mlflow.parentRunId) and logs its own params and metric
 series; the parent records the grid, every trial's final metric and the best trial. Rerunning a sweep
-resumes its trials (their run keys are fixed by the configuration).
+resumes its trials (their run keys are fixed by the configuration) and logs no metric twice.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import dataclasses
 import itertools
 import json
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -163,12 +164,17 @@ def _summarize(
 def _log_parent(job: TrainJob, parent: str | None, summary: dict[str, Any], metric: str) -> None:
     if parent is None:
         return
+    from mlflow.entities import Metric
+
     client = tracking.make_client(job.tracking, Path(job.base_dir))
-    for entry in summary["trials"]:
-        if entry["metric"] is not None:
-            client.log_metric(parent, f"trials/{metric}", entry["metric"], step=entry["index"])
+    now_ms = int(time.time() * 1000)
+    values = [(f"trials/{metric}", e["metric"], e["index"]) for e in summary["trials"] if e["metric"] is not None]
     if summary["best"] is not None:
-        client.log_metric(parent, f"best/{metric}", summary["best"]["metric"])
+        values.append((f"best/{metric}", summary["best"]["metric"], 0))
+    fresh = tracking.unlogged(client, parent, [Metric(key, float(v), now_ms, step) for key, v, step in values])
+    if fresh:  # a rerun of the sweep finds them all logged
+        client.log_batch(parent, metrics=fresh)
+    if summary["best"] is not None:
         client.set_tag(parent, "best_trial", str(summary["best"]["index"]))
         client.set_tag(parent, "best_run_key", summary["best"]["run_key"])
     client.log_dict(parent, summary, "sweep.json")

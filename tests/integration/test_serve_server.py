@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import base64
 import concurrent.futures
+import contextlib
+import http.server
+import logging
 import os
 import socket
+import threading
 import time
+import tracemalloc
 
 import msgpack
 import numpy as np
 import pytest
 import torch
+from websockets.frames import Frame, Opcode
 from websockets.sync.client import connect
 
 from lap.config import ServeConfig
@@ -348,3 +354,218 @@ def test_ipv6_hosts_parse_and_serve(policy):
         return  # no IPv6 loopback on this machine: the parse is what was checked
     with RunningServer(ZeroPolicy(), serve_config(host="::1")) as srv, PolicyClient(srv.url) as client:
         assert srv.url.startswith("ws://[::1]:") and client.infer({"prompt": "x"})["actions"].shape == (2, 7)
+
+
+# -- connection abuse: junk frames, aborted requests, pipelined frames --------------------------------
+
+JUNK = b"\xc1"  # one byte that is never msgpack: answered bad_request
+
+
+def test_eight_junk_sending_clients_do_not_lock_out_a_good_client():
+    """The acceptance case: junk-sending clients hold every slot (max_clients 8); a good client is still served
+    within 2 s, taking the slot of the connection longest without a valid request (closed with 1008)."""
+    cfg = serve_config()
+    assert cfg.max_clients == 8
+    with RunningServer(ZeroPolicy(), cfg) as srv:
+        junk = [PolicyClient(srv.url) for _ in range(cfg.max_clients)]
+        for client in junk:
+            with pytest.raises(ServeError, match="bad_request|not a msgpack message"):
+                client.send_frame(JUNK)
+        start = time.monotonic()
+        with PolicyClient(srv.url, connect_timeout_s=1) as good:
+            assert good.infer({"prompt": "x"})["actions"].shape == (2, 7)
+        assert time.monotonic() - start < 2.0
+        with pytest.raises(ServerClosedError) as closed:
+            junk[0].send_frame(JUNK)  # the oldest junk sender lost its slot
+        assert closed.value.code == 1008 and "requests were invalid" in closed.value.reason
+        assert srv.server.stats.evicted == 1
+        for client in junk:
+            client.close()
+
+
+def test_well_behaved_clients_are_never_evicted():
+    with RunningServer(ZeroPolicy(), serve_config(max_clients=2)) as srv:
+        fine = [PolicyClient(srv.url) for _ in range(2)]
+        fine[0].infer({"prompt": "x"})  # one valid, one that has sent nothing yet: neither gives up its slot
+        with pytest.raises(ServeError) as err:
+            PolicyClient(srv.url, connect_timeout_s=1)
+        assert err.value.kind == "overloaded"
+        for client in fine:
+            assert client.infer({"prompt": "x"})["actions"].shape == (2, 7)
+            client.close()
+
+
+def test_junk_frames_do_not_keep_a_connection_open():
+    # Junk every 0.2 s, faster than the idle timeout: the deadline counts valid requests only.
+    with RunningServer(ZeroPolicy(), serve_config(idle_timeout_s=1.0, max_invalid_requests=None)) as srv:
+        with PolicyClient(srv.url) as client:
+            start = time.monotonic()
+            with pytest.raises(ServerClosedError) as closed:
+                while time.monotonic() - start < 10:
+                    with pytest.raises(ServeError, match="not a msgpack message"):
+                        client.send_frame(JUNK)
+                    time.sleep(0.2)
+            assert closed.value.code == 1000 and "idle for more than 1 s (no valid request)" in closed.value.reason
+            assert time.monotonic() - start < 5.0
+    # max_invalid_requests bad requests in a row close the connection with 1008; a valid one resets the count.
+    with RunningServer(ZeroPolicy(), serve_config(max_invalid_requests=3)) as srv, PolicyClient(srv.url) as client:
+        for _ in range(2):
+            with pytest.raises(ServeError):
+                client.send_frame(JUNK)
+        assert client.infer({"prompt": "x"})["actions"].shape == (2, 7)
+        for _ in range(3):
+            with pytest.raises(ServeError):
+                client.send_frame(JUNK)
+        with pytest.raises(ServerClosedError) as closed:
+            client.send_frame(JUNK)
+        assert closed.value.code == 1008 and closed.value.reason == "3 invalid requests in a row"
+
+
+class GatedPolicy:
+    """Counts its calls; the first one waits for `release` (a request stuck in inference, the rest queued)."""
+
+    metadata = {"server": "test"}
+
+    def __init__(self) -> None:
+        self.calls, self.release = 0, threading.Event()
+
+    def infer(self, req):
+        self.calls += 1
+        if self.calls == 1:
+            assert self.release.wait(30)
+        return {"actions": np.zeros((2, 7), np.float32)}
+
+
+def _masked_binary(payload: bytes) -> bytes:
+    return Frame(Opcode.BINARY, payload).serialize(mask=True)
+
+
+def _wait_until(condition, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def test_requests_of_aborted_connections_are_not_computed():
+    """Eight clients send a request and abort the connection while it waits: the policy thread skips them."""
+    policy = GatedPolicy()
+    with RunningServer(policy, serve_config()) as srv:
+        aborted = [_upgrade_then_go_silent(srv.port) for _ in range(8)]
+        for sock in aborted:
+            sock.sendall(_masked_binary(pack({"prompt": "x", "decode_text": True})))
+        assert _wait_until(lambda: srv.server.stats.requests == 8, 10)  # one in the policy, seven queued
+        for sock in aborted:
+            sock.close()
+        _wait_until(lambda: not getattr(srv.server, "_open", {}), 5)  # the server saw them go
+        policy.release.set()
+        with PolicyClient(srv.url) as good:
+            assert good.infer({"prompt": "x"})["actions"].shape == (2, 7)
+        assert policy.calls == 2  # the one already running, and the good client's
+        assert srv.server.stats.abandoned == 7
+
+
+def test_pipelined_frames_are_bounded_by_max_queued_frames():
+    """A client that pipelines 24 frames of 1 MB while the policy is busy: the server holds about
+    (max_queued_frames + 2) of them, not all 24 (TCP back-pressure keeps the rest in the client)."""
+    policy = GatedPolicy()
+    frame = _masked_binary(pack({"prompt": "x", "pad": bytes(2**20)}))
+    cfg = serve_config(max_message_mb=1.5, max_queued_frames=2, handshake_timeout_s=0.5)  # a quick close at the end
+    with RunningServer(policy, cfg) as srv:
+        sock = _upgrade_then_go_silent(srv.port)
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+
+            def send_all() -> None:
+                with contextlib.suppress(OSError):
+                    for _ in range(24):
+                        sock.sendall(frame)
+
+            sender = threading.Thread(target=send_all, daemon=True)
+            sender.start()
+            assert _wait_until(lambda: policy.calls == 1, 10)
+            sender.join(timeout=1.0)  # blocks for good once the server stops reading
+            held_mb = (tracemalloc.get_traced_memory()[0] - before) / 2**20
+        finally:
+            tracemalloc.stop()
+            policy.release.set()
+            sock.close()
+    assert held_mb < 8, f"the server holds {held_mb:.1f} MB of 24 pipelined 1 MB frames"
+
+
+def test_ipv6_wildcard_is_dual_stack():
+    if not socket.has_dualstack_ipv6():
+        pytest.skip("no dual-stack IPv6 on this machine")
+    with RunningServer(ZeroPolicy(), serve_config(host="::"), token=TOKEN) as srv:
+        for host in ("127.0.0.1", "[::1]"):
+            with PolicyClient(f"ws://{host}:{srv.port}", token=TOKEN, connect_timeout_s=1) as client:
+                assert client.infer({"prompt": "x"})["actions"].shape == (2, 7)
+
+
+def test_serving_off_loopback_without_a_token_warns_loudly(caplog):
+    cfg = serve_config(host="0.0.0.0", allow_remote_without_token=True)
+    with caplog.at_level(logging.INFO, logger="lap.serve.server"), RunningServer(ZeroPolicy(), cfg):
+        pass
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any("WITHOUT A TOKEN" in m and "anyone on the network" in m and "drive the robot" in m for m in warnings)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="lap.serve.server"), RunningServer(ZeroPolicy(), serve_config()):
+        pass  # loopback: no warning
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+class _HelloHandler(http.server.BaseHTTPRequestHandler):
+    def do_GET(self) -> None:  # noqa: N802 (the stdlib's name)
+        self.send_response(200)
+        self.end_headers()
+        self.wfile.write(b"hello")
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def _not_a_websocket_server(kind: str):
+    """The URL of a port on loopback that answers HTTP (a plain web server), a TCP banner (like sshd) or closes
+    at once."""
+    if kind == "http":
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _HelloHandler)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        try:
+            yield f"ws://127.0.0.1:{server.server_address[1]}"
+        finally:
+            server.shutdown()
+            server.server_close()
+        return
+    listener = socket.create_server(("127.0.0.1", 0))
+
+    def banner() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = listener.accept()
+                if kind == "tcp":
+                    conn.sendall(b"SSH-2.0-OpenSSH_9.6\r\n")
+                conn.close()
+
+    threading.Thread(target=banner, daemon=True).start()
+    try:
+        yield f"ws://127.0.0.1:{listener.getsockname()[1]}"
+    finally:
+        listener.close()
+
+
+@pytest.mark.parametrize("kind", ["http", "tcp", "closing"])
+def test_serve_ping_of_a_port_that_is_not_a_policy_server_fails_in_one_line(kind, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from lap.cli import main
+
+    monkeypatch.chdir(tmp_path)  # the serve defaults, whatever params.yaml says
+    with _not_a_websocket_server(kind) as url:
+        result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1", "--timeout", "2"])
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output  # no traceback
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"ping {url} failed: {url} "), lines

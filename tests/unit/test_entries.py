@@ -92,7 +92,7 @@ def test_bad_entries_are_errors_naming_the_key_path(repo_root, change, message):
 def test_finetune_mixture_must_be_a_mixture(repo_root):
     raw = _params(repo_root)
     raw["finetune"]["mixture"] = "mine"
-    with pytest.raises(config.ConfigError, match=r"finetune.mixture 'mine' is not one of data.mixtures"):
+    with pytest.raises(config.ConfigError, match=r"finetune.mixture: 'mine' is not one of data.mixtures"):
         config.validate_params(raw)
 
 

@@ -18,6 +18,7 @@ from hypothesis.extra import numpy as hnp
 
 from lap.serve.protocol import RequestError, pack, unpack
 from lap.serve.request import (
+    GRIPPER_TOLERANCE,
     MAX_STATE_POSITION_M,
     PRIMARY_KEYS,
     ROT6D_TOLERANCE,
@@ -53,6 +54,7 @@ def decode(frame: bytes) -> Query | None:
     columns_32 = query.state[3:9].reshape(2, 3).T
     assert np.abs(query.state[:3]).max() <= MAX_STATE_POSITION_M  # metres, not millimetres or 1e30
     assert np.abs(columns_32.T @ columns_32 - np.eye(2)).max() <= ROT6D_TOLERANCE  # a rotation, not zeros
+    assert -GRIPPER_TOLERANCE <= query.state[9] <= 1 + GRIPPER_TOLERANCE  # an opening, not 7.5 or 1e30
     assert query.frame in ("base", "end_effector") and query.prompt.strip()
     return query
 
@@ -108,6 +110,7 @@ def _request_with(**obs) -> dict:
 @given(requests())
 @example(_request_with(state=np.full(STATE_DIM, 1e30, np.float32)))
 @example(_request_with(state=np.array([0.4, 0, 0.2, 0, 0, 0, 0, 0, 0, 1], np.float32)))
+@example(_request_with(state=np.array([0.4, 0, 0.2, 1, 0, 0, 0, -1, 0, 1e308])))  # a gripper of 1e308
 def test_random_requests_decode_or_name_the_key(request):
     decode(pack(request))
 

@@ -112,11 +112,18 @@ def test_serving_dtypes_resolve_auto_per_device():
         serve_config(weights_dtype="bfloat16", compute_dtype="float32")
 
 
-def test_decoded_text_is_returned_on_request(policy):
-    out = policy.infer({**example_request(policy.metadata), "decode_text": True})
+def test_decoded_text_is_returned_on_request_only_where_the_server_allows_it(policy):
+    from lap.serve.policy import LapPolicy
+
+    asked = {**example_request(policy.metadata), "decode_text": True}
+    with pytest.raises(RequestError, match=r"decode_text: this server does not decode text on request \(serve"):
+        policy.infer(asked)  # the default: a client cannot switch on the most expensive path
+    assert "text" not in policy.infer({**asked, "decode_text": False})  # switching it off is always allowed
+    allowing = LapPolicy(policy.model, policy.tokenizer, policy.norm, cfg=serve_config(allow_request_decode_text=True))
+    out = allowing.infer(asked)
     assert isinstance(out["text"], str)
     assert ("text_motion" in out) != ("text_error" in out)  # random weights rarely write valid grammar
-    assert "text" not in policy.infer(example_request(policy.metadata))
+    assert "text" not in allowing.infer(example_request(policy.metadata))
 
 
 def test_an_overlong_prompt_is_a_bad_request(policy):

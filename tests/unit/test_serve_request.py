@@ -99,6 +99,10 @@ def _with_state(state) -> dict:
         ([0.45, 0, 0.25, 0, 0, 0, 0, 0, 0, 1], r"rotation part .* not orthonormal: max\|C\^T C - I\| = 1 > 0.01"),
         ([0.45, 0, 0.25, 2, 0, 0, 0, -2, 0, 1], r".*not orthonormal: max\|C\^T C - I\| = 3"),  # scaled columns
         ([0.45, 0, 0.25, 1, 0, 0, 0.6, 0.8, 0, 1], r".*not orthonormal: max\|C\^T C - I\| = 0.6"),  # not perpendicular
+        ([0.45, 0, 0.25, 1, 0, 0, 0, -1, 0, 1e30], r"gripper 1e\+30 at index 9 is outside \[0, 1\] \(1 = open"),
+        ([0.45, 0, 0.25, 1, 0, 0, 0, -1, 0, -1e30], r"gripper -1e\+30 at index 9 is outside \[0, 1\]"),
+        ([0.45, 0, 0.25, 1, 0, 0, 0, -1, 0, 7.5], r"gripper 7.5 at index 9 .*accepted -0.1 .. 1.1\)"),
+        ([0.45, 0, 0.25, 1, 0, 0, 0, -1, 0, -0.2], r"gripper -0.2 at index 9 is outside"),
     ],
 )
 def test_implausible_states_are_bad_requests(state, match):
@@ -121,3 +125,11 @@ def test_states_of_real_clients_pass_the_pose_check():
         ):
             parse_request(_with_state(state))
     parse_request(_with_state(np.array([9.99, -9.99, 0, 1, 0, 0, 0, 1, 0, 1])))  # the position bound is inclusive
+    for gripper in (-0.09, 0.0, 0.5, 1.0, 1.04, 1.09):  # LIBERO's qpos / 0.04 runs a little past 1
+        parse_request(_with_state(np.array([0.4, 0, 0.2, 1, 0, 0, 0, 1, 0, gripper])))
+
+
+def test_a_float64_gripper_of_1e308_is_a_bad_request():
+    state = np.array([0.45, 0, 0.25, 1, 0, 0, 0, -1, 0, 1e308])  # finite in float64, inf in float32
+    with pytest.raises(RequestError, match=r"observation/state: gripper 1e\+308 at index 9 is outside \[0, 1\]"):
+        parse_request(base(state=state))

@@ -230,7 +230,8 @@ def test_inspect_prints_summary_samples_and_writes_a_contact_sheet(built, tmp_pa
     assert Image.open(png).size == (40 + 2 * 96, 3 * 96)
     bad = CliRunner().invoke(cli, ["shards", "inspect", str(tmp_path)])
     assert bad.exit_code == 2 and "manifest.json: missing" in bad.output
-    assert json.loads((out / "shards" / "manifest.json").read_text())["rows_per_second"] > 0
+    assert json.loads((out / "shards_metrics.json").read_text())["rows_per_second"] > 0  # beside the output
+    assert " rows/s)" in res.output
 
 
 def test_stage_outputs_replace_their_own_files_only(built, tmp_path):

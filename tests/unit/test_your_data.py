@@ -176,6 +176,12 @@ def test_finetune_from_nothing_but_a_params_entry(layouts, checkpoint, tmp_path,
     manifest = driver.run(job, tmp_path / "out" / f"lap-{name}-4.json", extra=info)
     assert manifest["step"] == 3 and np.isfinite(manifest["metrics"]["train/loss"])
     assert shards() == data  # up to date: nothing rebuilt
+    # All 6 episodes to train on leaves none to validate: the error says which value works and where to set it.
+    with pytest.raises(ValueError, match=r"6 episodes; fine-tuning on 6 .*at most 5, e.g. \[5\] in params.yaml"):
+        make_mixture_finetune_shards(
+            params, name, None, 6, seed=0, checkpoint=checkpoint, build_dir=built, out_dir=tmp_path / "six",
+            rows_per_group=32, base=tmp_path,
+        )  # fmt: skip
 
 
 def test_inspect_reads_a_params_entry_and_exports_an_episode_for_describe(layouts, tmp_path):
@@ -196,3 +202,214 @@ def test_inspect_reads_a_params_entry_and_exports_an_episode_for_describe(layout
     assert described.exit_code == 0 and "10 fps, window 10 steps, frame end_effector" in described.output
     unknown = CliRunner().invoke(main, ["inspect", str(paths["arm6_demo"]), "--entry", "arm6_demo"])
     assert unknown.exit_code == 2 and "no standardization entry 'arm6_demo'" in unknown.output
+
+
+# -- issue 28, item 9: adding your data for fine-tuning reruns neither the stats, the shards nor pre-training --------
+
+
+def _dvc(repo: Path, *args: str) -> str:
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "dvc", *args], cwd=repo, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, f"dvc {' '.join(args)}\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
+    return done.stdout
+
+
+def test_stats_and_shards_track_the_pretraining_mixture_only(repo_root, tmp_path):
+    """A real DVC on the repository's dvc.yaml and params.yaml: the stats and shards stages, recorded as done, stay
+    up to date when a fine-tuning entry, its mixture and its dataset under data/raw are added (the guide's step 4),
+    and go stale when a key the pre-training mixture reads changes."""
+    import shutil
+    import subprocess
+
+    repo = tmp_path / "repo"
+    for name in ("lap", "pipelines"):
+        shutil.copytree(repo_root / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("dvc.yaml", "params.yaml"):
+        shutil.copy(repo_root / name, repo / name)
+    done = (
+        "data/sim/panda__lift/meta/info.json",
+        "data/raw/README",
+        "outputs/fetch/manifest.json",
+        "outputs/stats/global.json",
+        "outputs/shards/manifest.json",
+    )
+    for out in done:  # the stages' inputs and outputs after a run (data/raw: the fetch stage's, empty)
+        (repo / out).parent.mkdir(parents=True, exist_ok=True)
+        (repo / out).write_text("{}\n")
+    (repo / "outputs/shards_metrics.json").write_text('{"seconds": 1.0}\n')
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    _dvc(repo, "init", "-q")
+    _dvc(repo, "commit", "-f", "-q", "stats", "shards")
+    assert json.loads(_dvc(repo, "status", "--json", "stats", "shards")) == {}
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["data"]["entries"]["arm6_demo"] = {"format": "lerobot", "embodiment": "arm6_follower"}
+    params["data"]["mixtures"]["arm6_demo"] = [{"name": "arm6_demo", "path": "data/raw/arm6", "entry": "arm6_demo"}]
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (repo / "data/raw/arm6/meta").mkdir(parents=True)
+    (repo / "data/raw/arm6/meta/info.json").write_text("{}\n")
+    assert json.loads(_dvc(repo, "status", "--json", "stats", "shards")) == {}
+    for key, value in (("split_seed", 1), ("mixture", "sim-tasks")):  # what the pre-training mixture reads
+        changed = yaml.safe_load((repo / "params.yaml").read_text())
+        changed["data"][key] = value
+        (repo / "params.yaml").write_text(yaml.safe_dump(changed, sort_keys=False))
+        assert set(json.loads(_dvc(repo, "status", "--json", "stats", "shards"))) == {"stats", "shards"}, key
+        (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_rebuilt_unchanged_shard_set_is_byte_identical_output_and_timed_beside_it(tmp_path_factory, tmp_path):
+    """The stats and shards stages run twice on the same inputs: the shards stage writes the same bytes to every
+    file of its output (its manifest and its copy of the statistics included: DVC hashes the directory); its
+    wall time goes to <out_dir>_metrics.json, which the summary, `lap shards inspect` and the report's stage
+    times read."""
+    from lap.config import LanguageActionConfig
+    from lap.data.shards.build import build_shards, metrics_path
+    from lap.data.shards.report import inspect_shards
+    from lap.data.shards.stats import run_stats
+    from lap.eval.stages import stage_seconds
+    from tests.helpers.shards import cached_build, configs, train_text_tokenizer
+
+    root, _, _ = cached_build(tmp_path_factory)
+    data, stats, cfg = configs(root, tmp_path)
+    run_stats(data, stats)
+    first = build_shards(data, cfg, LanguageActionConfig(), text_tokenizer_trainer=train_text_tokenizer)
+    before = _tree(tmp_path / "shards")
+    timing = json.loads(metrics_path(tmp_path / "shards").read_text())
+    assert metrics_path(tmp_path / "shards") == tmp_path / "shards_metrics.json"
+    assert timing["seconds"] > 0 and timing["rows_per_second"] > 0 and first["seconds"] == timing["seconds"]
+    assert not {"seconds", "rows_per_second"} & set(json.loads(before["manifest.json"]))
+    run_stats(data, stats)  # both stages rerun (e.g. after a code change), on the same inputs
+    build_shards(data, cfg, LanguageActionConfig(), text_tokenizer_trainer=train_text_tokenizer)
+    assert _tree(tmp_path / "shards") == before
+    assert " rows/s)" in inspect_shards(tmp_path / "shards", num_samples=1, png=tmp_path / "sheet.png")
+    params = Params.model_validate({"shards": {"out_dir": str(tmp_path / "shards")}})
+    times = stage_seconds(params)
+    assert times["shards"] == round(json.loads(metrics_path(tmp_path / "shards").read_text())["seconds"], 1)
+
+
+# -- issue 28, item 10: --suggest proposes the tool centre point and warns about travel no arm makes -----------------
+
+
+def _flange_urdf(scale: float = 1.0) -> str:
+    """The test arm with a flange body (the name --suggest picks) and two fingertip bodies 10 cm out on prismatic
+    joints; `scale` multiplies every origin (1000: a model exported in millimetres)."""
+    import re
+
+    from tests.helpers.robot_models import arm6_urdf
+
+    text = re.sub(r"<visual>.*?</visual>", "", arm6_urdf()).replace("tool0", "flange")
+    tips = "".join(
+        f'  <link name="{side}_fingertip"/>\n  <joint name="{side}_finger" type="prismatic"><parent link="flange"/>'
+        f'<child link="{side}_fingertip"/><origin xyz="{y} 0 0.1" rpy="0 0 0"/><axis xyz="1 0 0"/>'
+        '<limit lower="-0.04" upper="0.04" effort="10" velocity="1"/></joint>\n'
+        for side, y in (("left", 0.04), ("right", -0.04))
+    )
+    text = text.replace("</robot>", tips + "</robot>")
+    return re.sub(
+        r'xyz="([-0-9. e]+)"(?=\s*rpy)',
+        lambda m: 'xyz="' + " ".join(str(float(v) * scale) for v in m.group(1).split()) + '"',
+        text,
+    )
+
+
+def test_suggest_proposes_the_fingertips_centre_instead_of_the_flange(layouts, tmp_path):
+    root, paths = layouts
+    model = tmp_path / "arm6_flange.urdf"
+    model.write_text(_flange_urdf())
+    proposal = suggest_entry(paths["arm6_demo"], name="arm6_demo", model=model)
+    spec = proposal.fields["kinematics"]
+    assert spec["ee_body"] == "flange"
+    np.testing.assert_allclose(spec["tcp_offset"], [0.0, 0.0, 0.1], atol=1e-9)
+    text = render(proposal, paths["arm6_demo"])
+    assert "fingertip bodies 'left_fingertip', 'right_fingertip'" in text and "tcp_offset: [0.0, 0.0, 0.1]" in text
+    assert "instead of the body 'flange'" in text and "flange is a guess" not in text
+    assert any("6 of 6 sampled episodes standardize" in c for c in proposal.checks), proposal.checks
+    assert not any(c.startswith("WARNING") for c in proposal.checks)
+    # The proposed entry puts the end effector 10 cm out along the flange's z axis.
+    entry = load_entries(yaml.safe_load(text), source="suggestion")["arm6_demo"]
+    raw = lerobot_raw(LeRobotDataset(paths["arm6_demo"]), 0, videos=False)
+    tcp = standardize_episode(entry, raw, with_images=False)
+    flange = standardize_episode(
+        entry.model_copy(update={"kinematics": entry.kinematics.model_copy(update={"tcp_offset": (0, 0, 0)})}),
+        raw,
+        with_images=False,
+    )
+    np.testing.assert_allclose(tcp.ee_pos, flange.ee_pos + flange.ee_rot @ np.array([0.0, 0.0, 0.1]), atol=1e-9)
+
+
+def test_suggest_proposes_a_site_welded_to_the_flange(layouts, tmp_path):
+    import mujoco
+
+    root, paths = layouts
+    urdf = tmp_path / "arm6_flange.urdf"
+    urdf.write_text(_flange_urdf())
+    spec = mujoco.MjSpec.from_file(str(urdf))
+    spec.compiler.fusestatic = False  # keep the flange a body of its own
+    spec.compiler.boundmass, spec.compiler.boundinertia = 1e-3, 1e-6
+    spec.body("flange").add_site(name="pinch", pos=[0.0, 0.0, 0.12])
+    spec.compile()
+    model = tmp_path / "arm6_flange.xml"
+    model.write_text(spec.to_xml())
+    proposal = suggest_entry(paths["arm6_demo"], name="arm6_demo", model=model)
+    kin = proposal.fields["kinematics"]
+    assert kin.get("ee_site") == "pinch" and "ee_body" not in kin and "tcp_offset" not in kin, kin
+    assert "site 'pinch', fixed 12.0 cm from 'flange'" in render(proposal, paths["arm6_demo"])
+
+
+def test_suggest_warns_when_the_end_effector_moves_metres_per_second(layouts, tmp_path):
+    root, paths = layouts
+    model = tmp_path / "arm6_mm.urdf"
+    model.write_text(_flange_urdf(scale=1000.0))  # a model in millimetres read as metres
+    proposal = suggest_entry(paths["arm6_demo"], name="arm6_demo", model=model)
+    warnings = [c for c in proposal.checks if c.startswith("WARNING")]
+    assert len(warnings) == 1 and "m/s on average" in warnings[0] and "a unit or column error" in warnings[0]
+    assert "WARNING: the end effector moves" in render(proposal, paths["arm6_demo"])
+    assert any("more than 1.5 m/s" in d for d in proposal.decide)
+
+
+def test_suggest_write_adds_the_entry_and_its_mixture_keeping_every_other_line(layouts, repo_root, tmp_path):
+    import difflib
+
+    from click.testing import CliRunner
+
+    from lap.cli import main
+    from lap.config import load_params
+
+    root, paths = layouts
+    params_file = tmp_path / "params.yaml"
+    before = (repo_root / "params.yaml").read_text()
+    params_file.write_text(before)
+    args = ["inspect", str(paths["arm6_demo"]), "--suggest", "--model", str(root / "arm6.urdf"), "--name", "arm6_demo"]
+    result = CliRunner().invoke(main, [*args, "--write", "--params", str(params_file)])
+    assert result.exit_code == 0, result.output
+    assert f"wrote data.entries.arm6_demo and data.mixtures.arm6_demo to {params_file}" in result.output
+    after = params_file.read_text()
+    diff = [d for d in difflib.ndiff(before.splitlines(), after.splitlines()) if d[:1] in "+-"]
+    removed = [d for d in diff if d.startswith("- ")]
+    assert len(removed) == 1 and removed[0].startswith("-   entries: {}  "), removed  # `{}` became a block
+    assert "# your own standardization entries by name" in after.split("entries:", 1)[1].splitlines()[0]
+    params = load_params(params_file)
+    expected = load_entries(yaml.safe_load(result.output.split("\nwrote ")[0]), source="suggestion")["arm6_demo"]
+    assert params.data.entries["arm6_demo"] == expected
+    (source,) = params.data.mixtures["arm6_demo"]
+    assert (source.path, source.entry, source.weight) == (str(paths["arm6_demo"]), "arm6_demo", 1.0)
+    assert params.data.mixture == "sim"  # the pre-training mixture is left as it was
+    again = CliRunner().invoke(main, [*args, "--write", "--params", str(params_file)])
+    assert again.exit_code == 2 and f"{params_file}: data.entries.arm6_demo exists already" in again.output
+    assert params_file.read_text() == after
+    # A params file whose data section has no entries key yet gets one; the mixture goes first under mixtures.
+    small = tmp_path / "small.yaml"
+    small.write_text(
+        "# mine\ndata:\n  mixture: sim   # pre-training\n  mixtures:\n    sim:\n"
+        "      - {name: sim, path: data/sim, entry: sim}\n"
+    )
+    result = CliRunner().invoke(main, [*args[:-1], "mine", "--write", "--params", str(small)])
+    assert result.exit_code == 0, result.output
+    doc = yaml.safe_load(small.read_text())
+    assert set(doc["data"]["entries"]) == {"mine"} and set(doc["data"]["mixtures"]) == {"sim", "mine"}
+    assert small.read_text().startswith("# mine\ndata:\n  mixture: sim   # pre-training\n")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import re
 from pathlib import Path
 from typing import Any
 
@@ -244,3 +245,72 @@ def model_positions(spec: KinematicsSpec, chain: Chain, stored_TJ: np.ndarray) -
     if spec.offset is not None:
         q_TJ = q_TJ + np.asarray(spec.offset)
     return q_TJ[:, joint_order(spec, chain)]
+
+
+# -- proposing the tool centre point (lap inspect --suggest) -------------------------------------------------
+
+_FINGERTIP = re.compile(r"finger|tip|pad|jaw", re.IGNORECASE)
+_TCP_SITE = re.compile(r"tcp|grip|pinch|center|centre|ee|eef|end_?effector", re.IGNORECASE)
+_MIN_OFFSET_M = 1e-3
+"""A site or fingertip centre closer than this to the end-effector body's origin moves nothing."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TcpProposal:
+    """Where the gripper closes, relative to an end-effector body: a site fixed to it (`ee_site`), else an offset
+    in its frame (`tcp_offset`, m) to the centre of its fingertip bodies; `evidence` says which and why."""
+
+    ee_site: str | None
+    tcp_offset: tuple[float, float, float] | None
+    evidence: str
+
+
+def _descendants(model: Any, body: int) -> list[int]:
+    return [b for b in range(model.nbody) if b != body and body in _ancestors(model, b)]
+
+
+def _welded(model: Any, body: int, ee: int) -> bool:
+    """True when no joint lies between the body and its ancestor ee (the body moves with ee)."""
+    up = _ancestors(model, body)
+    return not any(model.body_jntnum[b] for b in up[: up.index(ee)])
+
+
+def propose_tcp(model: Any, ee_body: str, path: str) -> TcpProposal | None:
+    """The tool centre point below `ee_body` (a flange or hand link) of a compiled model (load_model): a site
+    welded to it or to a body welded below it (a name like tcp/grip/pinch first, else the farthest), else the
+    mean of the origins of its fingertip bodies (names with finger/tip/pad/jaw; the deepest of each branch) at
+    the model's reference pose; None when the model has neither, or both sit at the body's origin."""
+    mujoco = _import_mujoco()
+    ee = _lookup(model, "body", ee_body, path)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    R, x = data.xmat[ee].reshape(3, 3), data.xpos[ee]
+
+    def local(world: np.ndarray) -> np.ndarray:
+        return R.T @ (np.asarray(world) - x)
+
+    below = _descendants(model, ee)
+    sites = [
+        (s, float(np.linalg.norm(local(data.site_xpos[s]))))
+        for s in range(model.nsite)
+        if int(model.site_bodyid[s]) in (ee, *below) and _welded(model, int(model.site_bodyid[s]), ee)
+    ]
+    sites = [(s, d) for s, d in sites if d > _MIN_OFFSET_M]
+    if sites:
+        s, d = max(sites, key=lambda sd: (bool(_TCP_SITE.search(_name(model, "site", sd[0]))), sd[1]))
+        name = _name(model, "site", s)
+        return TcpProposal(name, None, f"site {name!r}, fixed {100 * d:.1f} cm from {ee_body!r} (the model's)")
+    tips = [b for b in below if _FINGERTIP.search(_name(model, "body", b))]
+    tips = [b for b in tips if not any(t != b and b in _ancestors(model, t) for t in tips)]  # the deepest
+    if not tips:
+        return None
+    offset = np.mean([local(data.xpos[b]) for b in tips], axis=0)
+    if np.linalg.norm(offset) <= _MIN_OFFSET_M:
+        return None
+    names = ", ".join(repr(_name(model, "body", b)) for b in tips)
+    return TcpProposal(
+        None,
+        tuple(round(float(v), 4) + 0.0 for v in offset),  # + 0.0: no -0.0 in the YAML
+        f"the centre of the fingertip bodies {names} at the model's reference pose, in the frame of "
+        f"{ee_body!r}, {100 * float(np.linalg.norm(offset)):.1f} cm out (a body's origin: CHECK where the pads are)",
+    )

@@ -6,14 +6,15 @@ lives in lap/data/writers/lerobot.py and is re-exported here. Legend: T frames, 
 
 Anything the files do not support is a DatasetError that names the dataset directory or file and the
 episode, camera or field: unreadable metadata, a frame table or video that does not decode, an fps in
-info.json that the timestamps (or a video's frame rate) contradict.
+info.json that the timestamps (or a video's frame rate) contradict, an episode row repeated or missing, a
+task that is not text or whose task_index points at another task's text, JSON nested too deep.
 """
 
 from __future__ import annotations
 
 import io
-import json
 import logging
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from PIL import Image
 
 from lap.data.errors import IMAGE_ERRORS, DatasetError
 from lap.data.readers import lerobot_format as fmt
+from lap.data.readers.jsonfile import parse_json, read_json
 from lap.data.readers.lerobot_format import FeatureSpec
 from lap.data.video import VideoReader
 
@@ -40,13 +42,8 @@ def is_lerobot_dataset(path: str | Path) -> bool:
 def _read_jsonl(path: Path) -> list[Any]:
     if not path.is_file():
         raise DatasetError(f"{path}: missing (required by LeRobot v2.x)")
-    rows = []
-    for n, line in enumerate(path.read_bytes().splitlines(), 1):
-        try:
-            rows.extend([json.loads(line)] if line.strip() else [])
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DatasetError(f"{path}: line {n}: not valid JSON: {exc}") from None
-    return rows
+    lines = enumerate(path.read_bytes().splitlines(), 1)
+    return [parse_json(line, f"{path}: line {n}") for n, line in lines if line.strip()]
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
@@ -70,13 +67,14 @@ class LeRobotDataset:
         self.robot_type: str | None = self.info.get("robot_type")
         self.features: dict[str, dict[str, Any]] = self.info["features"]
         stats_path = self.root / fmt.STATS_PATH
-        self.stats: dict[str, Any] | None = _read_json(stats_path) if stats_path.is_file() else None
+        self.stats: dict[str, Any] | None = read_json(stats_path) if stats_path.is_file() else None
         if self.version == "v3.0":
             self.tasks, self._episodes = self._load_v3_meta()
         else:
             self.tasks = _legacy_tasks(self.root / fmt.LEGACY_TASKS_PATH)
             path = self.root / fmt.LEGACY_EPISODES_PATH
-            self._episodes = fmt.check_episode_rows(_read_jsonl(path), path)
+            rows = fmt.check_episode_rows(_read_jsonl(path), path)
+            self._episodes = fmt.index_episodes([(path, rows)], self.info, self.root)
         self._data_cache: tuple[Path, pa.Table, np.ndarray] | None = None
         self._videos: dict[str, VideoReader] = {}  # video key -> reader of its current file
 
@@ -87,19 +85,26 @@ class LeRobotDataset:
         text = next((n for n in ("task", "__index_level_0__") if n in table.column_names), None)
         if text is None or "task_index" not in table.column_names:
             raise DatasetError(f"{path}: expected task_index and task columns, got {table.column_names}")
-        indices = table["task_index"].to_pylist()
-        if not all(isinstance(i, int) for i in indices):
-            raise DatasetError(f"{path}: task_index must be integers, got {indices[:5]!r:.60}")
-        tasks = [str(t) for _, t in sorted(zip(indices, table[text].to_pylist(), strict=True), key=lambda p: p[0])]
+        if not (pa.types.is_string(table[text].type) or pa.types.is_large_string(table[text].type)):
+            raise DatasetError(f"{path}: column {text!r}: expected task strings, got {table[text].type}")
+        try:
+            rows = list(zip(table["task_index"].to_pylist(), table[text].to_pylist(), strict=True))
+        except UnicodeDecodeError as exc:
+            raise DatasetError(f"{path}: column {text!r}: not valid UTF-8: {exc}") from None
+        tasks = _check_tasks(path, rows, text)
         files = sorted((self.root / fmt.EPISODES_DIR).glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(f"{self.root / fmt.EPISODES_DIR}: no episode metadata parquet files")
-        rows: list[dict[str, Any]] = []
+        per_file = []
         for path in files:
             table = _read_parquet(path)
             keep = [name for name in table.column_names if not name.startswith("stats/")]
-            rows.extend(fmt.check_episode_rows(table.select(keep).to_pylist(), path, ("data/chunk_index",)))
-        return tasks, sorted(rows, key=lambda r: r["episode_index"])
+            try:
+                rows = table.select(keep).to_pylist()
+            except UnicodeDecodeError as exc:  # a string column (tasks) of bytes that are not UTF-8
+                raise DatasetError(f"{path}: not valid UTF-8 text: {exc}") from None
+            per_file.append((path, fmt.check_episode_rows(rows, path, ("data/chunk_index",))))
+        return tasks, fmt.index_episodes(per_file, self.info, self.root)
 
     @property
     def num_episodes(self) -> int:
@@ -149,12 +154,44 @@ class LeRobotDataset:
         for key in self.video_keys if videos else ():
             if "timestamp" not in out:
                 raise DatasetError(f"{path}: episode {index}: no timestamp column to find the {key!r} frames by")
-            out[key] = self._video(meta, key, out["timestamp"])
-        task_index = out["task_index"][0] if "task_index" in out and len(out["task_index"]) else 0
+            out[key] = self._video(meta, key, out["timestamp"]) if table.num_rows else self._no_frames(key)
+        out["task"] = self._task(meta, out.get("task_index"), path)
+        return out
+
+    def _task(self, meta: dict[str, Any], task_index_T: np.ndarray | None, path: Path) -> str:
+        """The text of the episode's task_index (its first frame's), which must be one of the task texts its
+        metadata row lists (a renumbered tasks file would otherwise label it with another task's text)."""
+        index = meta["episode_index"]
+        framed = task_index_T is not None and len(task_index_T) > 0
+        task_index = task_index_T[0] if framed else 0
         if not (isinstance(task_index, int | np.integer) and 0 <= task_index < len(self.tasks)):
             raise DatasetError(f"{path}: episode {index} task_index {task_index}, dataset has {len(self.tasks)} tasks")
-        out["task"] = self.tasks[int(task_index)]
-        return out
+        task = self.tasks[int(task_index)]
+        listed = meta.get("tasks")  # the episode's task texts in its metadata row (LeRobot writes them)
+        named = isinstance(listed, list) and listed and all(isinstance(t, str) for t in listed)
+        if framed and named and task not in listed:
+            raise DatasetError(
+                f"{path}: episode {index}: task_index {task_index} is task {task!r:.60}, but the episode "
+                f"metadata lists tasks {listed!r:.80}: expected task_index to point at one of them"
+            )
+        return task
+
+    def rows_present(self, i: int) -> int:
+        """The frames of episode i that its data file actually holds (0 when it cannot be read): what an
+        episode skipped as unreadable adds to the accounting, whatever its metadata `length` claims."""
+        try:
+            return self._episode_table(self.episode_meta(i))[0].num_rows
+        except DatasetError:
+            return 0
+
+    def _no_frames(self, key: str) -> np.ndarray:
+        """uint8 [0, H, W, 3]: a 0-length episode's camera, nothing to decode; standardization counts the
+        episode as a zero_length skip, with or without videos (the stats and the shards stage agree)."""
+        shape = self.features[key]["shape"]
+        if len(shape) != 3 or 3 not in (shape[0], shape[2]):
+            raise DatasetError(f"{self.root / fmt.INFO_PATH}: features.{key}: shape {shape}, expected [H, W, 3]")
+        height, width = shape[:2] if shape[2] == 3 else shape[1:]
+        return np.zeros((0, height, width, 3), dtype=np.uint8)
 
     def _check_timestamps(self, timestamp_T: np.ndarray, path: Path, index: int) -> None:
         """Finite, increasing, and one frame period apart at info.json's fps (what LeRobot itself checks)."""
@@ -228,11 +265,11 @@ class LeRobotDataset:
                 values = column.to_numpy(zero_copy_only=False)
                 if name in fmt.DEFAULT_FEATURES:
                     return values
-        except pa.ArrowException as exc:
+        except (pa.ArrowException, UnicodeDecodeError) as exc:  # UnicodeDecodeError: a string cell, not UTF-8
             raise DatasetError(f"{where}: {exc}") from None
         shape = tuple(feature["shape"])
-        if values.size != table.num_rows * int(np.prod(shape)):
-            raise DatasetError(f"{where}: cells do not all have shape {shape}")
+        if values.size != table.num_rows * math.prod(shape):  # Python ints: np.prod wraps around at 2**63
+            raise DatasetError(f"{where}: cells do not all have info.json's shape {list(shape)}")
         return values.reshape(table.num_rows, *shape)
 
     def _video(self, meta: dict[str, Any], key: str, timestamp_T: np.ndarray) -> np.ndarray:
@@ -287,19 +324,33 @@ class LeRobotDataset:
         self.close()
 
 
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: not valid JSON: {exc}") from None
-
-
 def _legacy_tasks(path: Path) -> list[str]:
     rows = _read_jsonl(path)
     for n, row in enumerate(rows):
-        if not (isinstance(row, dict) and isinstance(row.get("task_index"), int) and isinstance(row.get("task"), str)):
-            raise DatasetError(f"{path}: row {n}: expected task_index (integer) and task (string), got {row!r:.80}")
-    return [row["task"] for row in sorted(rows, key=lambda r: r["task_index"])]
+        if not isinstance(row, dict):
+            raise DatasetError(f"{path}: row {n}: expected an object with task_index and task, got {row!r:.80}")
+    return _check_tasks(path, [(row.get("task_index"), row.get("task")) for row in rows], "task")
+
+
+def _check_tasks(path: Path, rows: list[tuple[Any, Any]], text: str) -> list[str]:
+    """The task texts by task_index: each row a string task (not null, not bytes) and an integer task_index,
+    the indices exactly 0 .. N - 1 (a renumbered index would label episodes with another task's text)."""
+    tasks: dict[int, str] = {}
+    for n, (task_index, task) in enumerate(rows):
+        if not isinstance(task, str):
+            raise DatasetError(f"{path}: row {n}: {text}: expected the task text (a string), got {task!r:.60}")
+        try:
+            task.encode("utf-8")
+        except UnicodeEncodeError as exc:
+            raise DatasetError(f"{path}: row {n}: {text}: not valid Unicode text ({exc.reason})") from None
+        if not (isinstance(task_index, int) and not isinstance(task_index, bool) and 0 <= task_index < len(rows)):
+            raise DatasetError(
+                f"{path}: row {n}: task_index: expected an integer in 0 .. {len(rows) - 1}, got {task_index!r:.40}"
+            )
+        if task_index in tasks:
+            raise DatasetError(f"{path}: row {n}: task_index {task_index} repeats; expected each task index once")
+        tasks[task_index] = task
+    return [tasks[i] for i in range(len(rows))]
 
 
 def _image(cell: Any, where: str) -> np.ndarray:

@@ -10,12 +10,14 @@ import dataclasses
 import json
 import math
 import os
+import string
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from lap.data.errors import DatasetError
+from lap.data.readers.jsonfile import read_json
 
 CODEBASE_VERSION = "v3.0"
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -46,6 +48,13 @@ DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
 NUMERIC_DTYPES = ("float32", "float64", "int32", "int64", "uint8", "bool")
 FPS_TOLERANCE = 0.01
 """Relative difference allowed between info.json's fps, the timestamps' frame period and a video's frame rate."""
+TEMPLATE_FIELDS = {
+    ("v3.0", "data_path"): ("chunk_index", "file_index"),
+    ("v3.0", "video_path"): ("video_key", "chunk_index", "file_index"),
+    ("v2.x", "data_path"): ("episode_chunk", "episode_index"),
+    ("v2.x", "video_path"): ("episode_chunk", "video_key", "episode_index"),
+}
+"""The fields each path template of info.json may name (LeRobot's DEFAULT_*_PATH of each version)."""
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
 
@@ -110,10 +119,7 @@ def load_info(root: Path) -> dict[str, Any]:
     path = root / INFO_PATH
     if not path.is_file():
         raise DatasetError(f"{root}: no {INFO_PATH} (not a LeRobot dataset, or its writer never finalized)")
-    try:
-        info = json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: not valid JSON: {exc}") from None
+    info = read_json(path)
     if not isinstance(info, dict):
         raise DatasetError(f"{path}: expected a JSON object, got {type(info).__name__}")
     version = info.get("codebase_version", "")
@@ -131,6 +137,7 @@ def load_info(root: Path) -> dict[str, Any]:
     for key in templates:
         if not isinstance(info.get(key), str):
             raise DatasetError(f"{path}: {key} must be a path template string, got {info.get(key)!r:.60}")
+        _check_template(path, key, info[key], TEMPLATE_FIELDS["v3.0" if version == "v3.0" else "v2.x", key])
     if version != CODEBASE_VERSION and not (_is_count(info.get("chunks_size")) and info["chunks_size"] > 0):
         raise DatasetError(f"{path}: chunks_size must be a positive integer, got {info.get('chunks_size')!r:.40}")
     if not isinstance(info.get("robot_type"), str | None):
@@ -140,16 +147,64 @@ def load_info(root: Path) -> dict[str, Any]:
     return info
 
 
+def _check_template(path: Path, key: str, template: str, fields: tuple[str, ...]) -> None:
+    """A path template names only `fields`, plainly (no `{chunk_index.attr}` or `{x[0]}`), and formats."""
+    try:
+        names = [name for _, name, _, _ in string.Formatter().parse(template) if name is not None]
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {key} {template!r:.80}: not a format template: {exc}") from None
+    unknown = [name for name in names if name not in fields]
+    if unknown:
+        raise DatasetError(f"{path}: {key} {template!r:.80}: field {unknown[0]!r:.40}, expected only {fields}")
+    try:
+        template.format(**{name: "key" if name == "video_key" else 0 for name in fields})
+    except (ValueError, TypeError, LookupError, AttributeError) as exc:  # "{chunk_index:zz}", "{x:>{nope}}"
+        raise DatasetError(f"{path}: {key} {template!r:.80}: does not format with integer indices: {exc!r}") from None
+
+
 def check_episode_rows(rows: Any, path: Path, keys: tuple[str, ...] = ()) -> list[dict[str, Any]]:
-    """Episode metadata rows (episodes.jsonl, meta/episodes/*.parquet), each with an integer episode_index and
-    length (and `keys`); sorted by episode_index."""
+    """Episode metadata rows (episodes.jsonl, meta/episodes/*.parquet) in file order, each with an integer
+    episode_index and length (and `keys`)."""
     for n, row in enumerate(rows):
         if not isinstance(row, dict) or not all(_is_count(row.get(k)) for k in ("episode_index", "length")):
             raise DatasetError(f"{path}: row {n}: expected episode_index and length as counts, got {row!r:.100}")
         missing = [k for k in keys if row.get(k) is None]
         if missing:
-            raise DatasetError(f"{path}: episode {row['episode_index']}: no {missing}")
-    return sorted(rows, key=lambda r: r["episode_index"])
+            raise DatasetError(f"{path}: row {n}: episode {row['episode_index']}: no {missing}")
+    return list(rows)
+
+
+def index_episodes(files: list[tuple[Path, list[dict[str, Any]]]], info: dict[str, Any], root: Path) -> list[dict]:
+    """The episode rows of every metadata file, sorted: each episode_index once, and every one of
+    0 .. total_episodes - 1 present (info.json's total_episodes, or the number of rows when it has none).
+
+    A repeated row would be read twice and the episode it displaces never; a DatasetError names the file, the
+    row, the field and what was expected."""
+    first: dict[int, tuple[Path, int]] = {}
+    for path, rows in files:
+        for n, row in enumerate(rows):
+            index = row["episode_index"]
+            if index in first:
+                seen_path, seen_n = first[index]
+                raise DatasetError(
+                    f"{path}: row {n}: episode_index {index} repeats {seen_path} row {seen_n}; expected each "
+                    "episode once"
+                )
+            first[index] = (path, n)
+    total = info.get("total_episodes")
+    expected = total if _is_count(total) else len(first)
+    where = f"{root / INFO_PATH}'s total_episodes {total}" if _is_count(total) else f"{len(first)} rows"
+    for index, (path, n) in first.items():
+        if index >= expected:
+            raise DatasetError(f"{path}: row {n}: episode_index {index}, expected 0 .. {expected - 1} ({where})")
+    if len(first) < expected:
+        gap = next(i for i in range(expected) if i not in first)
+        names = ", ".join(str(p) for p, _ in files) if len(files) <= 3 else f"{files[0][0].parent.parent}/*"
+        raise DatasetError(
+            f"{names}: no row with episode_index {gap}: expected episodes 0 .. {expected - 1} ({where}), "
+            f"found {len(first)}"
+        )
+    return sorted((row for _, rows in files for row in rows), key=lambda r: r["episode_index"])
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import logging
+import math
 import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -23,6 +23,7 @@ import numpy as np
 from PIL import Image
 
 from lap.data.errors import IMAGE_ERRORS, DatasetError
+from lap.data.readers.jsonfile import read_json
 from lap.data.readers.raw import RawEpisode
 from lap.data.readers.tfexample import RecordError, iter_records, parse_example
 
@@ -46,7 +47,7 @@ class Leaf:
 
     @property
     def size(self) -> int:
-        return int(np.prod(self.shape)) if self.shape else 1
+        return math.prod(self.shape)  # Python ints: np.prod wraps around at 2**63 (a shape of [2**62 + 1, 4])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,10 +149,7 @@ def load_builder(builder_dir: str | Path) -> tuple[dict[str, Any], list[Leaf]]:
         path = builder_dir / name
         if not path.is_file():
             raise DatasetError(f"{builder_dir}: not an RLDS builder directory ({name} is missing)")
-        try:
-            out.append(_mapping(json.loads(path.read_bytes()), str(path)))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DatasetError(f"{path}: not valid JSON: {exc}") from None
+        out.append(_mapping(read_json(path), str(path)))  # bounded depth: parse_features recurses
     try:
         return out[0], parse_features(out[1])
     except DatasetError as exc:
@@ -182,7 +180,7 @@ def list_shards(builder_dir: str | Path, split: str = "train", info: dict[str, A
                 SHARD_INDEX=f"{i:05d}",
                 NUM_SHARDS=f"{len(lengths):05d}",
             )
-        except (KeyError, IndexError, ValueError) as exc:
+        except (KeyError, IndexError, ValueError, AttributeError) as exc:
             raise DatasetError(
                 f"{where}: split {split!r}: filepathTemplate {template!r:.80} or name: {exc!r}"
             ) from None

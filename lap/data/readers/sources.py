@@ -19,6 +19,7 @@ from typing import Any
 
 from lap.data.errors import DatasetError
 from lap.data.readers import rlds
+from lap.data.readers.jsonfile import read_json
 from lap.data.readers.lerobot import LeRobotDataset, is_lerobot_dataset
 from lap.data.readers.lerobot_format import INFO_PATH
 from lap.data.readers.raw import RawEpisode
@@ -106,8 +107,38 @@ def _looks_like_lerobot(directory: Path, subdirs: list[str]) -> bool:
     return "meta" in subdirs or ("data" in subdirs and any((directory / "data").glob("chunk-*")))
 
 
+def _walk(source_dir: Path) -> Iterator[tuple[Path, list[str]]]:
+    """(directory, its subdirectories) at and below `source_dir`, symlinked directories followed.
+
+    Each real directory is visited once (a link to an ancestor ends there, no loop). A dataset reached
+    twice (two links to it) would be read twice, and a link that points nowhere may have been a dataset:
+    both are a DatasetError naming the links."""
+    seen: dict[Path, Path] = {}
+
+    def fail(exc: OSError) -> None:
+        raise DatasetError(f"{exc.filename}: cannot list the source directory: {exc.strerror}")
+
+    for top, subdirs, files in os.walk(source_dir, followlinks=True, onerror=fail):
+        here = Path(top)
+        for name in files:
+            if (here / name).is_symlink() and not (here / name).exists():
+                link = here / name
+                raise DatasetError(f"{link}: a symbolic link to {os.readlink(link)}, which does not exist")
+        real = here.resolve()
+        if real in seen:
+            subdirs.clear()
+            if is_lerobot_dataset(here):
+                raise DatasetError(
+                    f"{here}: the same dataset as {seen[real]} (links to {real}): its episodes would be read "
+                    "twice; keep one path to each dataset in a source"
+                )
+            continue
+        seen[real] = here
+        yield here, subdirs
+
+
 def lerobot_roots(source_dir: str | Path) -> list[Path]:
-    """The LeRobot datasets at or below `source_dir`, sorted.
+    """The LeRobot datasets at or below `source_dir`, sorted; symlinked dataset directories are followed.
 
     A directory below it that has LeRobot's layout (meta/, data/chunk-*) but no meta/info.json (a writer that
     never finalized, a deleted file) is a DatasetError naming it: skipping it would lose its episodes in silence.
@@ -116,8 +147,7 @@ def lerobot_roots(source_dir: str | Path) -> list[Path]:
     if is_lerobot_dataset(source_dir):
         return [source_dir]
     roots, unfinished = [], []
-    for top, subdirs, _ in os.walk(source_dir):
-        here = Path(top)
+    for here, subdirs in _walk(source_dir):
         if is_lerobot_dataset(here):
             roots.append(here)
         elif _looks_like_lerobot(here, subdirs):
@@ -140,13 +170,15 @@ def _side_meta(root: Path) -> dict[str, Any] | None:
     path = root / SIDE_META
     if not path.is_file():
         return None
-    try:
-        side = json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: not valid JSON: {exc}") from None
+    side = read_json(path)
     if not isinstance(side, dict):
         raise DatasetError(f"{path}: expected a JSON object, got {type(side).__name__}")
     return side
+
+
+def lerobot_episode_key(name: str, index: int) -> str:
+    """The episode key (the standardized episode's id) of episode `index` of the LeRobot dataset `name`."""
+    return f"{name}:{index}"
 
 
 def lerobot_raw(dataset: LeRobotDataset, index: int, *, videos: bool = True, name: str | None = None) -> RawEpisode:
@@ -157,7 +189,7 @@ def lerobot_raw(dataset: LeRobotDataset, index: int, *, videos: bool = True, nam
     episode = dataset.episode(index, videos=videos)
     steps = {k: v for k, v in episode.items() if k != "task" and k not in ("episode_index", "index", "task_index")}
     metadata: dict[str, Any] = {"task": episode["task"], "episode_index": index, "fps": dataset.fps}
-    metadata["episode_key"] = f"{name or dataset.root.name}:{index}"
+    metadata["episode_key"] = lerobot_episode_key(name or dataset.root.name, index)
     metadata["robot_type"] = dataset.robot_type
     metadata["feature_names"] = feature_names(dataset.features)
     side = _side_meta(dataset.root)
@@ -202,8 +234,8 @@ def detect_format(source_dir: str | Path) -> str:
     source_dir = Path(source_dir)
     if (source_dir / "dataset_info.json").is_file():
         return "rlds"
-    if is_lerobot_dataset(source_dir) or any(source_dir.rglob("meta/info.json")) or any(source_dir.rglob("meta")):
-        return "lerobot"
+    if any(is_lerobot_dataset(here) or "meta" in subdirs for here, subdirs in _walk(source_dir)):
+        return "lerobot"  # symlinked datasets included (lerobot_roots follows them too)
     raise DatasetError(f"{source_dir}: neither an RLDS builder directory nor a LeRobot dataset")
 
 

@@ -13,6 +13,7 @@ Finally the proposed entry is validated and tried on the sampled episodes; the r
 from __future__ import annotations
 
 import itertools
+import logging
 import re
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,8 @@ from lap.data.readers.lerobot import LeRobotDataset
 from lap.data.readers.lerobot_format import DEFAULT_FEATURES
 from lap.data.readers.sources import detect_format, iter_raw, lerobot_roots
 from lap.data.readers.standardize import standardize_episode
+
+logger = logging.getLogger(__name__)
 
 NUM_SAMPLED = 8
 """Episodes whose values the guesses are made from."""
@@ -147,6 +150,8 @@ def suggest_entry(path: str | Path, *, name: str | None = None, model: str | Pat
     elif states:
         joints = max(states, key=lambda f: sum(bool(f.names and JOINT_NAME.search(f.name(c))) for c in range(f.width)))
         pose_columns[joints.key] = guess_kinematics(p, layout, joints, arm, Path(model) if model else None)
+        if model is not None:
+            _propose_tcp(p, Path(model))
     else:
         p.decide.append("pose: no numeric observation feature; point pose (or kinematics) at the end-effector pose")
     guess_grippers(p, layout, arm, pose_columns)
@@ -168,13 +173,64 @@ def suggest_entry(path: str | Path, *, name: str | None = None, model: str | Pat
     if episodes:
         guess_alignment(p, episodes)
         episodes = _try(entry_name, p, layout)
-        travel = [100 * float(np.linalg.norm(np.diff(ep.ee_pos, axis=0), axis=1).sum()) for ep in episodes]
-        p.checks.append(
-            f"{len(episodes)} of {len(layout.raws)} sampled episodes standardize; the end effector travels "
-            f"{min(travel):.0f}-{max(travel):.0f} cm per episode"
-        )
+        _check_travel(p, episodes, len(layout.raws))
     p.fields = {"name": entry_name, **p.fields}
     return p
+
+
+MAX_MEAN_SPEED_M_S = 1.5
+"""Mean end-effector speed over an episode above which the proposal warns: tabletop arms move a few to a few
+tens of cm per second (docs/your-data.md, step 5); metres per second mean a unit or column error."""
+
+
+def _check_travel(p: Proposal, episodes: list[Any], num_sampled: int) -> None:
+    """The end effector's path length per episode, with a warning when the mean speed is not an arm's."""
+    travel = [float(np.linalg.norm(np.diff(ep.ee_pos, axis=0), axis=1).sum()) for ep in episodes]
+    seconds = [len(ep) / ep.fps for ep in episodes]
+    p.checks.append(
+        f"{len(episodes)} of {num_sampled} sampled episodes standardize; the end effector travels "
+        f"{100 * min(travel):.0f}-{100 * max(travel):.0f} cm per episode"
+    )
+    speed = [t / max(s, 1e-9) for t, s in zip(travel, seconds, strict=True)]
+    fast = [i for i, v in enumerate(speed) if v > MAX_MEAN_SPEED_M_S]
+    if fast:
+        i = max(fast, key=lambda k: speed[k])
+        warning = (
+            f"WARNING: the end effector moves {travel[i]:.1f} m in {seconds[i]:.1f} s ({speed[i]:.1f} m/s on average) "
+            f"in {len(fast)} of {len(episodes)} sampled episodes, more than {MAX_MEAN_SPEED_M_S} m/s: a unit or "
+            "column error (kinematics.unit deg/rad, kinematics.columns or joints, pose.pos_unit, pose.pos, the fps); "
+            "fix it before training"
+        )
+        p.checks.append(warning)
+        p.decide.append(warning.removeprefix("WARNING: "))
+        logger.warning("suggest: %s", warning)
+
+
+def _propose_tcp(p: Proposal, model: Path) -> None:
+    """Move an end-effector body the guess named to the tool centre point of the model (a site or the centre
+    of the fingertips), and say so; left as it is when the model has neither."""
+    from lap.data.readers.kinematics import load_model, propose_tcp
+
+    spec = p.fields["kinematics"]
+    if "ee_body" not in spec or spec.get("tcp_offset"):
+        return
+    tcp = propose_tcp(load_model(model), spec["ee_body"], str(model))
+    if tcp is None:
+        return
+    body = spec["ee_body"]
+    if tcp.ee_site is not None:
+        del spec["ee_body"]
+        spec["ee_site"] = tcp.ee_site
+    else:
+        spec["tcp_offset"] = list(tcp.tcp_offset)
+    p.why["kinematics"] += f"; tool centre point: {tcp.evidence}"
+    p.decide[:] = [
+        f"kinematics: the tool centre point is proposed from the model ({tcp.evidence}) instead of the body "
+        f"{body!r}; CHECK that it is the point the gripper closes at"
+        if item.startswith(f"kinematics.ee_body: {body} is a guess")
+        else item
+        for item in p.decide
+    ]
 
 
 def _entry_name(path: Path) -> str:
@@ -213,3 +269,71 @@ def render(p: Proposal, path: str | Path) -> str:
         f"# and look at its language-actions: lap inspect {path} --entry {name} --params params.yaml",
     ]
     return "\n".join(lines) + "\n"
+
+
+# -- --write: the entry and a mixture that reads it, into params.yaml ----------------------------------------
+
+
+def _top_section(lines: list[str], name: str, path: str) -> tuple[int, int]:
+    """[start, stop) of the lines of a top-level section (its key line included)."""
+    start = next((i for i, line in enumerate(lines) if re.match(rf"{name}:\s*(#.*)?$", line)), None)
+    if start is None:
+        raise ValueError(f"{path}: no top-level `{name}:` section to write into")
+    stop = next((i for i in range(start + 1, len(lines)) if re.match(r"[^\s#]", lines[i])), len(lines))
+    while stop > start + 1 and not lines[stop - 1].strip():
+        stop -= 1
+    return start, stop
+
+
+def _insert_under(lines: list[str], key: str, block: list[str], start: int, stop: int, path: str) -> None:
+    """Put `block` first under `  key:` of the section lines[start:stop] (made a block mapping when it is `{}`),
+    or add the key at the section's end."""
+    for i in range(start + 1, stop):
+        found = re.match(rf"  {key}:(\s*)(\{{\s*\}})?(\s*#.*)?$", lines[i].rstrip("\n"))
+        if found:
+            if found.group(2):  # `entries: {}   # comment` -> `entries:   # comment`
+                lines[i] = f"  {key}:{found.group(1)}{' ' * len(found.group(2))}{found.group(3) or ''}"
+                lines[i] = lines[i].rstrip() + "\n"
+            lines[i + 1 : i + 1] = block
+            return
+        if re.match(rf"  {key}:", lines[i]):
+            raise ValueError(f"{path}: data.{key} is written in flow style ({lines[i].strip()}); add the entry by hand")
+    lines[stop:stop] = [f"  {key}:\n", *block]
+
+
+def params_with_proposal(text: str, p: Proposal, dataset_dir: str | Path, path: str = "params.yaml") -> str:
+    """params.yaml's text with the proposed entry under data.entries and a mixture of the same name that reads
+    `dataset_dir` with it under data.mixtures; every other line is kept as it is (comments included), and the
+    result is checked to parse to the old document plus those two keys."""
+    fields = dict(p.fields)
+    name = fields.pop("name")
+    old = yaml.safe_load(text) or {}
+    data = old.get("data") or {}
+    for key in ("entries", "mixtures"):
+        if name in (data.get(key) or {}):
+            raise ValueError(f"{path}: data.{key}.{name} exists already: remove it, or pass another --name")
+    entry_lines = [f"    {name}:  # lap inspect {dataset_dir} --suggest: check what it listed under DECIDE\n"]
+    for key in sorted(fields, key=_FIELD_ORDER.index):
+        value = fields[key]
+        if isinstance(value, dict):
+            entry_lines.append(f"      {key}:\n")
+            entry_lines.extend(f"        {k}: {_flow(v)}\n" for k, v in value.items())
+        else:
+            entry_lines.append(f"      {key}: {_flow(value)}\n")
+    source = {"name": name, "path": str(dataset_dir), "entry": name}
+    mixture_lines = [f"    {name}:  # fine-tuning: finetune.mixture={name}\n", f"      - {_flow(source)}\n"]
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines[-1] += "\n"
+    start, stop = _top_section(lines, "data", path)
+    _insert_under(lines, "entries", entry_lines, start, stop, path)
+    start, stop = _top_section(lines, "data", path)
+    _insert_under(lines, "mixtures", mixture_lines, start, stop, path)
+    new_text = "".join(lines)
+    new = yaml.safe_load(new_text)
+    expected = {**old, "data": {**data}}
+    expected["data"]["entries"] = {**(data.get("entries") or {}), name: yaml.safe_load(yaml.safe_dump(fields))}
+    expected["data"]["mixtures"] = {**(data.get("mixtures") or {}), name: [source]}
+    if new != expected:
+        raise ValueError(f"{path}: the text edit would not give the expected document; add the entry by hand")
+    return new_text

@@ -4,10 +4,13 @@ Layout of `shards.out_dir`:
     train/shard-00000.parquet ...        training rows, globally shuffled
     val/shard-*.parquet                  validation episodes (hash of the episode id, val_fraction)
     eval/<embodiment>/shard-*.parquet    held-out embodiments, every step once
-    stats/                               a copy of the statistics the rows were normalized with
+    stats/                               a copy of the statistics the rows were normalized with (its
+                                         manifest without the stats stage's wall time)
     tokenizers/fast, tokenizers/text     FAST (fitted on training chunks) and the BPE text tokenizer
     manifest.json                        counts that account for every input step, realized vs target
                                          mixture, files with row groups and sha256, params, versions
+Beside it, `<out_dir>_metrics.json` (outputs/shards_metrics.json): the wall time and rows per second,
+kept out of the output so that an unchanged shard set keeps its hash.
 
 The shuffle is exact, not a buffer: every row gets a 64-bit key hashed from (seed, source,
 episode, t, copy), which is a uniformly random permutation. Pass 1 (one task per block) builds the
@@ -205,7 +208,7 @@ def build_block(task: _BlockTask) -> dict[str, Any]:
     counter, tally = SkipCounter(), _new_tally()
     tables: dict[str, list[pa.Table]] = collections.defaultdict(list)
     for ep in read_block(task.block, skip_policy(task.data, source, task.lang.convention), counter, with_images=True):
-        split = episode_split(task.block.source, ep, task.data)
+        split = episode_split(task.block.source, ep, task.data, task.block)
         copies, samples = _episode_rows(task, ep, split, spec, norm)
         _tally_episode(tally, split, copies, samples)
         if samples:
@@ -390,6 +393,11 @@ def _copy_stats(stats_dir: Path, out: Path) -> None:
     if target.exists():
         shutil.rmtree(target)
     shutil.copytree(stats_dir, target, ignore=shutil.ignore_patterns(EPISODES, ".*"))
+    copied = target / MANIFEST  # the stats stage's wall time out of it: the same statistics, the same bytes
+    if copied.is_file():
+        doc = json.loads(copied.read_text())
+        if isinstance(doc, dict) and "seconds" in doc:
+            atomic_write_json(copied, {k: v for k, v in doc.items() if k != "seconds"})
 
 
 def _block_tasks(
@@ -450,12 +458,24 @@ def build_shards(
     manifest["tokenizers"] = save_tokenizers(out, train_files, data, cfg, text_tokenizer_trainer)
     _copy_stats(stats_dir, out)
     manifest["fingerprint"] = fingerprint
-    manifest["seconds"] = round(time.perf_counter() - start, 3)
-    total_rows = sum(s["rows"] for s in manifest["splits"].values())
-    manifest["rows_per_second"] = round(total_rows / max(manifest["seconds"], 1e-9), 1)
     atomic_write_json(out / MANIFEST, manifest)
+    timing = _timing(manifest, time.perf_counter() - start)
+    atomic_write_json(metrics_path(out), timing)
     shutil.rmtree(work)
-    return manifest
+    return manifest | timing
+
+
+def metrics_path(out_dir: str | Path) -> Path:
+    """The stage's timings, beside `out_dir` (outputs/shards_metrics.json), not in it: wall times differ on every
+    run, and inside the output they would change its hash when every shard file is byte-identical (which reruns
+    every stage downstream under DVC)."""
+    out = Path(out_dir)
+    return out.with_name(f"{out.name}_metrics.json")
+
+
+def _timing(manifest: dict[str, Any], seconds: float) -> dict[str, Any]:
+    rows = sum(s["rows"] for s in manifest["splits"].values())
+    return {"seconds": round(seconds, 3), "rows": rows, "rows_per_second": round(rows / max(seconds, 1e-9), 1)}
 
 
 def _manifest(

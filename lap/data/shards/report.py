@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -11,15 +12,16 @@ from PIL import Image, ImageDraw
 
 from lap.data.rows import decode_jpeg, row_to_sample
 from lap.data.shard_files import load_manifest
+from lap.data.shards.build import metrics_path
 from lap.types import LASample
 
 
 def summary(manifest: dict[str, Any]) -> list[str]:
     """Splits, mixture and per-source step accounting, one line each."""
-    lines = [
-        f"image size {manifest['image_size']}, action horizon {manifest['action_horizon']}, "
-        f"{manifest['seconds']:.1f} s ({manifest['rows_per_second']:.0f} rows/s)"
-    ]
+    timing = ""  # the stage's wall time, when the caller merged <out_dir>_metrics.json in
+    if "seconds" in manifest:
+        timing = f", {manifest['seconds']:.1f} s ({manifest['rows_per_second']:.0f} rows/s)"
+    lines = [f"image size {manifest['image_size']}, action horizon {manifest['action_horizon']}{timing}"]
     lines.append("splits:")
     for split, e in manifest["splits"].items():
         lines.append(
@@ -78,6 +80,8 @@ def inspect_shards(
 ) -> str:
     """The report `lap shards inspect` prints; writes the contact sheet to `png` (default DIR/contact_sheet.png)."""
     manifest = load_manifest(shards_dir)
+    timing = metrics_path(shards_dir)  # the stage's wall time, kept beside the output (build.py)
+    manifest |= json.loads(timing.read_text()) if timing.is_file() else {}
     lines = [f"{shards_dir}: {manifest['format']}", *summary(manifest)]
     samples = first_samples(shards_dir, split, num_samples)
     lines.append(f"first {len(samples)} samples of {split}:")
