@@ -1,9 +1,41 @@
+# Code deps (lap/..., pipelines/...) are each stage's import closure, written by `python -m tests.helpers.deps --write`
+# and checked by tests/unit/test_stage_deps.py: edit the code, rerun --write, never hand-trim the lists.
 stages:
   fetch:
     cmd: python -m pipelines.fetch --params params.yaml
     deps:
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/errors.py
+      - lap/data/fetch.py
+      - lap/data/readers/__init__.py
+      - lap/data/readers/jsonfile.py
+      - lap/data/readers/lerobot.py
+      - lap/data/readers/lerobot_format.py
+      - lap/data/readers/raw.py
+      - lap/data/readers/rlds.py
+      - lap/data/readers/sources.py
+      - lap/data/readers/tfexample.py
+      - lap/data/table.py
+      - lap/data/video.py
+      - lap/language_action/__init__.py
+      - lap/language_action/config.py
+      - lap/language_action/geometry.py
+      - lap/logs.py
+      - lap/model/__init__.py
+      - lap/model/config.py
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
       - pipelines/fetch.py
-      - lap/data
     params:
       - fetch
     outs:
@@ -15,13 +47,52 @@ stages:
   stats:
     cmd: python -m pipelines.stats --params params.yaml
     deps:
-      - pipelines/stats.py
-      - lap/data
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/errors.py
+      - lap/data/readers
+      - lap/data/rows.py
+      - lap/data/shards/__init__.py
+      - lap/data/shards/blocks.py
+      - lap/data/shards/samples.py
+      - lap/data/shards/stats.py
+      - lap/data/table.py
+      - lap/data/video.py
+      - lap/files.py
+      - lap/hashing.py
       - lap/language_action
-      - data/sim
-      - data/raw
-    params:
-      - data
+      - lap/logs.py
+      - lap/model/__init__.py
+      - lap/model/config.py
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/tasks.py
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/stats.py
+      - data/sim                  # the default mixture's data; not data/raw, where your datasets land, but
+      - outputs/fetch/manifest.json   # what fetch mirrored there (full-oxe): after fetch, and when it brings more
+    params:                       # the keys the pre-training mixture reads, not all of `data`: an entry or a
+      - data.mixture              # mixture added for fine-tuning reruns nothing here (docs/your-data.md, 6);
+      - data.mixtures.${data.mixture}   # a data.entries entry it names: write it inline (docs/your-data.md)
+      - data.balance_weights
+      - data.action_horizon
+      - data.held_out_embodiments
+      - data.val_fraction
+      - data.val_episodes
+      - data.split_seed
+      - data.block_episodes
+      - data.max_skip_fraction
+      - data.skip_invalid
+      - data.success_only
       - stats
       - language_action           # its convention decides the chunks the statistics are taken over
     outs:
@@ -29,24 +100,89 @@ stages:
   shards:
     cmd: python -m pipelines.shards --params params.yaml
     deps:
-      - pipelines/shards.py
-      - lap/data
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/errors.py
+      - lap/data/readers
+      - lap/data/rows.py
+      - lap/data/shard_files.py
+      - lap/data/shards
+      - lap/data/table.py
+      - lap/data/video.py
+      - lap/files.py
+      - lap/hashing.py
       - lap/language_action
+      - lap/logs.py
+      - lap/model/__init__.py
+      - lap/model/config.py
       - lap/model/tokenizer.py
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/tasks.py
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/shards.py
       - outputs/stats
-      - data/sim
-      - data/raw
-    params:
-      - data
+      - data/sim                  # as stats: not data/raw, but what fetch mirrored there
+      - outputs/fetch/manifest.json
+    params:                       # as stats: the pre-training mixture's keys only
+      - data.mixture
+      - data.mixtures.${data.mixture}
+      - data.balance_weights
+      - data.action_horizon
+      - data.held_out_embodiments
+      - data.val_fraction
+      - data.val_episodes
+      - data.split_seed
+      - data.block_episodes
+      - data.max_skip_fraction
+      - data.skip_invalid
+      - data.success_only
       - shards
       - language_action
     outs:
       - outputs/shards
+    metrics:                      # the wall time, outside the output: an unchanged shard set keeps its hash
+      - outputs/shards_metrics.json:
+          cache: false
   sim:
     cmd: python -m pipelines.sim --params params.yaml
     deps:
-      - pipelines/sim.py
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/errors.py
+      - lap/data/readers/__init__.py
+      - lap/data/readers/jsonfile.py
+      - lap/data/readers/lerobot.py
+      - lap/data/readers/lerobot_format.py
+      - lap/data/table.py
+      - lap/data/video.py
+      - lap/data/writers/__init__.py
+      - lap/data/writers/lerobot.py
+      - lap/language_action/__init__.py
+      - lap/language_action/config.py
+      - lap/language_action/geometry.py
+      - lap/logs.py
+      - lap/model/__init__.py
+      - lap/model/config.py
+      - lap/sections.py
       - lap/sim
+      - lap/tasks.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/sim.py
     params:
       - sim
     outs:
@@ -56,11 +192,33 @@ stages:
       method: ${pretrain.methods}
     cmd: python -m pipelines.pretrain --params params.yaml --method ${item.method}
     deps:
-      - pipelines/pretrain.py
-      - lap/train
-      - lap/model
-      - lap/data
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/augment.py
+      - lap/data/collate.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/loader.py
+      - lap/data/rows.py
+      - lap/data/shard_files.py
+      - lap/data/table.py
+      - lap/files.py
       - lap/language_action
+      - lap/logs.py
+      - lap/model
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/tracking.py
+      - lap/train
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/pretrain.py
       - outputs/shards
     params:
       - pretrain
@@ -73,6 +231,50 @@ stages:
     metrics:
       - outputs/pretrain/metrics/${item.method}-${model.preset}.json:
           cache: false
+  pretrain_seeds:               # more training seeds of a method (pretrain_seeds.runs: <method>-seed<N>; none by default)
+    matrix:
+      run: ${pretrain_seeds.runs}
+    cmd: python -m pipelines.pretrain --params params.yaml --method ${item.run}
+    deps:
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/augment.py
+      - lap/data/collate.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/loader.py
+      - lap/data/rows.py
+      - lap/data/shard_files.py
+      - lap/data/table.py
+      - lap/files.py
+      - lap/language_action
+      - lap/logs.py
+      - lap/model
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/tracking.py
+      - lap/train
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/pretrain.py
+      - outputs/shards
+    params:
+      - pretrain
+      - model
+      - loader
+      - language_action
+    outs:
+      - outputs/pretrain/${item.run}-${model.preset}.json:
+          cache: false
+    metrics:
+      - outputs/pretrain/metrics/${item.run}-${model.preset}.json:
+          cache: false
   pretrain_scaling:
     matrix:
       preset: ${pretrain.scaling_presets}
@@ -80,11 +282,33 @@ stages:
       python -m pipelines.pretrain --params params.yaml --method ${pretrain.scaling_method}
       --preset ${item.preset} --scaling
     deps:
-      - pipelines/pretrain.py
-      - lap/train
-      - lap/model
-      - lap/data
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/augment.py
+      - lap/data/collate.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/loader.py
+      - lap/data/rows.py
+      - lap/data/shard_files.py
+      - lap/data/table.py
+      - lap/files.py
       - lap/language_action
+      - lap/logs.py
+      - lap/model
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/tracking.py
+      - lap/train
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/pretrain.py
       - outputs/shards
     params:
       - pretrain
@@ -105,11 +329,26 @@ stages:
       python -m pipelines.finetune --params params.yaml --method ${item.method} --episodes ${item.episodes}
       --out outputs/finetune/${item.method}-${model.preset}-${finetune.target_embodiment}-${item.episodes}.json
     deps:
-      - pipelines/finetune.py
-      - lap/train
-      - lap/model
+      - lap/__init__.py
+      - lap/config.py
       - lap/data
+      - lap/files.py
+      - lap/hashing.py
       - lap/language_action
+      - lap/logs.py
+      - lap/model
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/tasks.py
+      - lap/tracking.py
+      - lap/train
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/finetune.py
       - outputs/shards
       - outputs/pretrain/${item.method}-${model.preset}.json
       - data/raw                  # your datasets (finetune.mixture), fetched or copied there
@@ -127,10 +366,38 @@ stages:
   evaluate:
     cmd: python -m pipelines.evaluate --params params.yaml
     deps:
-      - pipelines/evaluate.py
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/collate.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/errors.py
+      - lap/data/rows.py
+      - lap/data/shard_files.py
+      - lap/data/table.py
+      - lap/data/video.py
       - lap/eval
+      - lap/files.py
+      - lap/language_action
+      - lap/logs.py
+      - lap/model
+      - lap/sections.py
+      - lap/serve
       - lap/sim
-      - lap/serve/policy.py
+      - lap/tasks.py
+      - lap/tracking.py
+      - lap/train/__init__.py
+      - lap/train/checkpoint.py
+      - lap/train/job.py
+      - lap/train/optim.py
+      - lap/train/parallel.py
+      - lap/train/session.py
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/evaluate.py
       - outputs/shards
       - outputs/pretrain
       - outputs/finetune
@@ -154,8 +421,45 @@ stages:
   report:
     cmd: python -m pipelines.report --params params.yaml
     deps:
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/collate.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/errors.py
+      - lap/data/rows.py
+      - lap/data/shard_files.py
+      - lap/data/table.py
+      - lap/data/video.py
+      - lap/eval/__init__.py
+      - lap/eval/closed_loop.py
+      - lap/eval/intervals.py
+      - lap/eval/metrics.py
+      - lap/eval/offline.py
+      - lap/eval/page.py
+      - lap/eval/paired.py
+      - lap/eval/plots.py
+      - lap/eval/report.py
+      - lap/files.py
+      - lap/language_action
+      - lap/logs.py
+      - lap/model
+      - lap/sections.py
+      - lap/serve
+      - lap/sim
+      - lap/tasks.py
+      - lap/tracking.py
+      - lap/train/__init__.py
+      - lap/train/checkpoint.py
+      - lap/train/job.py
+      - lap/train/optim.py
+      - lap/train/parallel.py
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
       - pipelines/report.py
-      - lap/eval
       - outputs/evaluate/manifest.json
     params:
       - report

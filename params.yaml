@@ -115,8 +115,9 @@ data:
   balance_weights: true         # weight x training steps, then normalized (reference)
   action_horizon: 16            # H of the flow-matching chunk (the stats are taken over these chunks)
   held_out_embodiments: []      # besides episodes flagged held_out in meta/lap.json (the simulator's held-out arms)
-  val_fraction: 0.025           # of the episodes, by a hash of the episode id
-  split_seed: 0
+  val_fraction: 0.0             # of the episodes, by a hash of the episode id (RLDS sources: the only rule)
+  val_episodes: 5               # ... and the 5 smallest hashes of each LeRobot dataset (each arm): whole episodes,
+  split_seed: 0                 # so the offline intervals resample episodes of every training arm
   block_episodes: 32            # episodes per Ray task (LeRobot); an RLDS task is one shard file
   max_skip_fraction: 0.05       # more skipped episodes than this fails the stage
   skip_invalid: false           # true: count invalid episodes as skipped instead of failing
@@ -179,7 +180,9 @@ serve:
   allow_remote_without_token: false
   max_message_mb: 4.0           # bigger request frames close the connection with 1009
   max_clients: 8                # more connections get HTTP 503
-  idle_timeout_s: 300.0         # a connection with no request for this long is closed (frees its slot); null: never
+  idle_timeout_s: 300.0         # a connection with no valid request for this long is closed (frees its slot); null: never
+  max_invalid_requests: 16      # this many bad requests in a row close the connection (1008); null: never
+  max_queued_frames: 2          # received, unanswered frames per connection (websockets max_queue)
   handshake_timeout_s: 5.0      # to complete the websocket handshake (and to answer a close)
   max_pending_handshakes: 16    # one more handshake in progress drops the oldest
   keepalive_s: 10.0             # ping interval and timeout; a client that does not answer is dropped
@@ -192,6 +195,7 @@ serve:
   num_steps: 10                 # Euler steps per chunk (reference: 10)
   use_cache: true               # prefix encoded once per request, denoised against its KV cache
   decode_text: false            # also return the greedy language-action text (slower)
+  allow_request_decode_text: false  # may a request switch decode_text on (the most expensive path)
   max_new_tokens: 64
   default_frame: base           # prompt frame when a request has no frame_description (DROID sends none)
   jpeg_quality: 95              # = shards.jpeg_quality: the model sees the JPEG artifacts it was trained on
@@ -211,7 +215,7 @@ sim:
   training_embodiments: [panda, sawyer, iiwa]
   held_out_embodiments: [ur5e, kinova3]   # meta/lap.json held_out: true (eval / fine-tuning only); study: all five
   tasks: [lift]                 # the study profile adds stack (and pick_place is there for your own runs)
-  training_episodes: 60         # successful demos per (training arm, task): the wider lift placement needs more
+  training_episodes: 65         # successful demos per (training arm, task): 60 to train on, 5 to validate (data.val_episodes)
   held_out_episodes: 10         # ... per (held-out arm, task): the eval shards and the fine-tuning data
   demo_noise:                   # DART: the expert's targets sent with a smooth random offset (training arms only);
     translation_m: 0.0          # off in the default: at 1 cm / 3 degrees lap's language-actions pointed the right
@@ -251,13 +255,14 @@ evaluate:
     decode_samples: 64          # greedy decodes per (split, dataset, embodiment) group (LAP variants): every row read
     decode_max_tokens: 64
     tsne_samples: 32            # answer embeddings per group for the t-SNE
-    seed: 0                     # flow noise and times, the same for every method
+    seed: 0                     # flow noise and times, and the bootstrap's draws, the same for every method
+    bootstrap_resamples: 1000   # resamples of the bootstrap over episodes (the offline intervals)
   closed_loop:
     enabled: true
-    seen_embodiments: [panda]           # the paper: 20 trials x every task x every arm; the CPU default: lift on
-    unseen_embodiments: [ur5e, kinova3] # one seen and two held-out arms (the study profile: every arm, lift + stack)
+    seen_embodiments: [panda, sawyer, iiwa]  # every training arm (the paper: 20 trials x every task x every arm)
+    unseen_embodiments: [ur5e, kinova3]      # two held-out arms (the study profile: every arm, lift + stack)
     tasks: [lift]
-    seen_trials: 30             # trials per seen (arm, task); the held-out pairs get trials.num_trials
+    seen_trials: null           # trials per seen (arm, task); null: trials.num_trials, as the held-out pairs
     executor: ray               # trial blocks as Ray tasks, one core each (parallel closed-loop trials)
     num_cpus: null              # null: every core
     trials_per_task: 10
@@ -265,7 +270,8 @@ evaluate:
       num_trials: 20            # per held-out (arm, task), as the paper
       actions_per_query: 4        # = sim.closed_loop (docs/results.md measures 2, 4 and 8)
       time_limit_s: null        # null: the task's own (lift 10 s, stack 16 s)
-      seed: 1000                # trial i starts from seed + i for every method; checked against the demos' seeds
+      seed: 100000              # trial i starts from seed + i for every method: test seeds (seed_ranges), checked
+                                # against the demonstrations' seeds
       num_videos: 1             # mp4s per (embodiment, task) and method, logged to MLflow
       render: true
     image_size: 64              # = sim.image_size
@@ -279,6 +285,11 @@ evaluate:
       max_step_rotation_deg: 20.0
       workspace_min: [-1.0, -1.0, -0.3]
       workspace_max: [1.0, 1.0, 1.5]
+  seed_runs: []                 # more training seeds (runs of pretrain_seeds.runs), on the same trials (the seeds profile)
+  seed_ranges:                  # closed-loop trial seeds by role, never mixed (docs/evaluation.md, "Three seed ranges")
+    tuning: [1000, 99999]       # every lever and recipe was chosen on these (1000+, 5000-5019): never a result
+    test: [100000, 199999]      # the reported tables: nothing is chosen on them
+  role: test                    # test: the tables are results (trial seeds must be test seeds); tuning: a lever's run
   finetune_trials: 20           # per fine-tuned checkpoint on its target arm; null: closed_loop.trials.num_trials
   blind_expert: true            # the scripted expert planning for the nominal cube, on the same trials (needs vision?)
   sim_dir: data/sim             # trial seeds are checked against the recorded demonstrations' seeds
@@ -357,6 +368,9 @@ pretrain:
   scaling_presets: []          # the model-size study (pretrain_scaling stage): the study profile sets it
   scaling_num_steps: 1000
   out_dir: outputs/pretrain
+
+pretrain_seeds:                 # more training seeds, <method>-seed<N> (the pretrain_seeds stage; the seeds profile), a
+  runs: []                      # section of its own: adding one retrains nothing else (docs/evaluation.md, "Training seeds")
 
 finetune:
   executor: ray
@@ -484,6 +498,14 @@ profiles:
       evaluate.closed_loop.trials.num_trials: 10   # 5 held-out arms x 2 tasks x 10 = 100 pooled trials per method
       finetune.methods: [lap, pi0]
       finetune.num_episodes: [2, 4, 8]
+  seeds:
+    description: >-
+      the default's comparison over training seeds (docs/results.md, "Training seeds"): lap and pi05_fast with 3
+      training seeds each (pi0 and vla0 with 1), each on the same test trials; the report gives each seed's
+      success, the mean and spread, and every pair compared over seeds and trials; `make run PROFILE=seeds`
+    set:
+      pretrain_seeds.runs: [lap-seed1, lap-seed2, pi05_fast-seed1, pi05_fast-seed2]
+      evaluate.seed_runs: [lap-seed1, lap-seed2, pi05_fast-seed1, pi05_fast-seed2]
   scaling-cpu:
     description: >-
       the CPU model-size family (scale-s, scale-m, scale-l: token and flow validation loss against size) on the

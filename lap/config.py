@@ -13,6 +13,7 @@ Each stage reads only its own section.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -156,8 +157,17 @@ class ServeConfig(Section):
     max_clients: int = Field(8, ge=1)
     """Open connections at most; more are refused at the handshake with HTTP 503."""
     idle_timeout_s: float | None = Field(300.0, gt=0)
-    """A connection that sends no request for this long is closed (code 1000, reason "idle ...") and frees its
-    slot, so idle clients cannot hold every slot; a client paused longer reconnects. None: never."""
+    """A connection that sends no valid request for this long is closed (code 1000, reason "idle ...") and frees
+    its slot, so idle or junk-sending clients cannot hold every slot; a client paused longer reconnects. Frames
+    answered with bad_request do not count as activity. None: never."""
+    max_invalid_requests: int | None = Field(16, ge=1)
+    """A connection whose last this-many requests in a row were all bad_request (junk, undecodable frames) is
+    closed with code 1008. None: never. At max_clients, a new client also takes the slot of a connection whose
+    last request was invalid."""
+    max_queued_frames: int = Field(2, ge=1)
+    """Frames a connection may have received but not yet answered (websockets' max_queue); past it the server
+    stops reading that socket (TCP back-pressure). Received data is bounded by about max_clients x
+    (max_queued_frames + 2) x max_message_mb."""
     handshake_timeout_s: float = Field(5.0, gt=0)
     """A TCP connection must complete the websocket handshake within this; also how long a close waits for
     the peer's close frame."""
@@ -186,6 +196,9 @@ class ServeConfig(Section):
     """Encode the prefix (images + prompt) once per request and denoise against its key/value cache."""
     decode_text: bool = False
     """Also decode the language-action text greedily (adds a forward per token) and return it as `text`."""
+    allow_request_decode_text: bool = False
+    """Let a request switch text decoding on (`decode_text: true`) when decode_text is false; refused
+    (bad_request) otherwise: it is the most expensive path. A request may always switch it off."""
     max_new_tokens: int = Field(64, ge=1)
     """Longest decoded text, in tokens."""
     default_frame: Literal["base", "end_effector"] = "base"
@@ -485,6 +498,44 @@ class PretrainConfig(TrainConfig):
     _ema_check = model_validator(mode="after")(_ema_fits_the_run)
 
 
+SEED_RUN = re.compile(r"(?P<method>[a-z0-9_]+?)(?:-seed(?P<offset>\d+))?")
+
+
+def parse_seed_run(name: str, *, field: str = "method") -> tuple[str, int]:
+    """(method, seed offset) of a training run's name: "lap" is (lap, 0), "lap-seed2" is (lap, 2)."""
+    match = SEED_RUN.fullmatch(name)
+    if match is None:
+        raise FieldError(field, f"{name!r} is not a method name or <method>-seed<N>")
+    return match["method"], int(match["offset"] or 0)
+
+
+def seed_run_name(method: str, offset: int) -> str:
+    """The inverse of parse_seed_run."""
+    return method if offset == 0 else f"{method}-seed{offset}"
+
+
+class PretrainSeedsConfig(Section):
+    """More training seeds (the pretrain_seeds stage, a DVC matrix over `runs`). A section of its own, so that
+    adding a seed reruns neither the pretrain stages nor anything they feed but the evaluation."""
+
+    runs: tuple[str, ...] = ()
+    """`<method>-seed<N>` trains `method` (one of pretrain.methods) as its pretrain stage does with pretrain.seed +
+    N and loader.seed + N (initial weights, flow noise and times, data order, augmentation); N >= 1, seed 0 is the
+    pretrain stage's own run (DVC's matrix is a cartesian product, so each run is named). The seeds profile: lap
+    and pi05_fast with seeds 1 and 2."""
+
+    @model_validator(mode="after")
+    def _named_runs(self) -> PretrainSeedsConfig:
+        for name in self.runs:
+            if parse_seed_run(name, field="runs")[1] == 0:
+                raise FieldError(
+                    "runs", f"{name!r}: expected <method>-seed<N> with N >= 1 (seed 0 is the pretrain run)"
+                )
+        if len(set(self.runs)) != len(self.runs):
+            raise FieldError("runs", f"expected distinct runs, got {list(self.runs)}")
+        return self
+
+
 class FinetuneConfig(TrainConfig):
     """The finetune stage: a pre-trained checkpoint on a held-out embodiment with N demonstrations."""
 
@@ -594,7 +645,9 @@ class OfflineEvalConfig(Section):
     tsne_samples: int = Field(64, ge=0)
     """Rows per group whose answer embeddings enter the t-SNE (variants with answer tokens)."""
     seed: int = 0
-    """Seed of the flow noise and times; the same for every method."""
+    """Seed of the flow noise and times, and of the bootstrap over episodes; the same for every method."""
+    bootstrap_resamples: int = Field(1000, ge=100)
+    """Resamples of the bootstrap over episodes behind the offline intervals (lap.eval.offline.offline_intervals)."""
 
 
 class ClosedLoopEvalConfig(Section):
@@ -608,9 +661,9 @@ class ClosedLoopEvalConfig(Section):
     """Held-out embodiments evaluated zero-shot."""
     tasks: tuple[str, ...] = ("lift", "stack", "pick_place")
     """Tasks on every embodiment (lap/sim/tasks.py)."""
-    trials: ClosedLoopConfig = ClosedLoopConfig()
-    """Trials per (embodiment, task) (default 20, as the paper), their seeds (the same for every method),
-    actions per query, time limit and videos."""
+    trials: ClosedLoopConfig = ClosedLoopConfig(seed=100_000)
+    """Trials per (embodiment, task) (default 20, as the paper), their seeds (the same for every method; by
+    default the first of EvaluateConfig.seed_ranges.test), actions per query, time limit and videos."""
     seen_trials: int | None = Field(None, gt=0)
     """Trials per seen (embodiment, task); None: trials.num_trials (held-out pairs always get that)."""
     executor: Literal["ray", "local"] = "ray"
@@ -637,6 +690,41 @@ class ClosedLoopEvalConfig(Section):
     def _known_names(self) -> ClosedLoopEvalConfig:
         check_arms_and_tasks(self, ("seen_embodiments", "unseen_embodiments"), what="seen and unseen")
         return self
+
+
+SeedRole = Literal["tuning", "test"]
+
+
+class SeedRangesConfig(Section):
+    """The closed-loop trial seeds by role, never mixed (docs/evaluation.md, "Three seed ranges"). The third
+    range, the demonstrations', is the set of seeds the simulator recorded (data/sim/*/meta/lap.json
+    episode_seeds, hashed below 2**31): the evaluate stage checks every trial seed against it at run time."""
+
+    tuning: tuple[int, int] = (1000, 99_999)
+    """Inclusive [first, last]: the trials every recipe and lever was chosen on (docs/results.md: 1000+ and
+    5000-5019; `lap sim` closed loops start at sim.closed_loop.seed 1000). Never reported as a result."""
+    test: tuple[int, int] = (100_000, 199_999)
+    """Inclusive [first, last]: the trials reported as results; nothing is chosen on them."""
+
+    @model_validator(mode="after")
+    def _disjoint(self) -> SeedRangesConfig:
+        for role in ("tuning", "test"):
+            first, last = getattr(self, role)
+            if not 0 <= first <= last:
+                raise FieldError(role, f"expected [first, last] with 0 <= first <= last, got [{first}, {last}]")
+        if self.tuning[0] <= self.test[1] and self.test[0] <= self.tuning[1]:
+            raise FieldError(
+                "test", f"{list(self.test)} overlaps tuning {list(self.tuning)}: the ranges must be disjoint"
+            )
+        return self
+
+    def role_of(self, first: int, last: int) -> SeedRole | None:
+        """The role whose range holds every seed of [first, last], or None."""
+        for role in ("tuning", "test"):
+            lo, hi = getattr(self, role)
+            if lo <= first and last <= hi:
+                return role  # type: ignore[return-value]
+        return None
 
 
 class TsneConfig(Section):
@@ -680,6 +768,15 @@ class EvaluateConfig(Section):
     finetune_trials: int | None = Field(None, gt=0)
     """Trials per task of each fine-tuned checkpoint on its target embodiment (data and compute efficiency).
     None: closed_loop.trials.num_trials."""
+    seed_runs: tuple[str, ...] = ()
+    """More training seeds of the compared methods, evaluated in closed loop on the same trials
+    (<method>-seed<N>, runs of pretrain_seeds.runs; the report's "Training seeds": each seed's success, mean and
+    spread, and the pairs of methods compared over seeds and trials, lap.eval.seeds)."""
+    seed_ranges: SeedRangesConfig = SeedRangesConfig()
+    """Which trial seeds are tuning seeds and which are test seeds."""
+    role: SeedRole = "test"
+    """What this evaluation's closed-loop tables are: test (results: every trial seed in seed_ranges.test) or
+    tuning (choosing a lever or a recipe: every trial seed in seed_ranges.tuning). Checked at load and run time."""
     blind_expert: bool = True
     """Also run the blind expert (the scripted expert planning for every object at the centre of its placement
     range) on the compared methods' trials: how much the tasks need vision (`blind_expert` in metrics.json)."""
@@ -695,6 +792,49 @@ class EvaluateConfig(Section):
     def _distinct_methods(self) -> EvaluateConfig:
         if not self.methods or len(set(self.methods)) != len(self.methods):
             raise FieldError("methods", f"expected distinct method names, got {list(self.methods)}")
+        return self
+
+    @model_validator(mode="before")
+    @classmethod
+    def _trial_seed_of_the_role(cls, raw: Any) -> Any:
+        """closed_loop.trials.seed left out: the first seed of the role's range (test: 100000), not the sim's 1000."""
+        if not isinstance(raw, dict):
+            return raw
+        cl = raw.get("closed_loop", {})
+        trials = cl.get("trials", {}) if isinstance(cl, dict) else None
+        if not isinstance(trials, dict) or "seed" in trials:
+            return raw
+        role, ranges = raw.get("role", "test"), raw.get("seed_ranges", {})
+        found = ranges.get(role) if isinstance(ranges, dict) else getattr(ranges, str(role), None)
+        first = (found or getattr(SeedRangesConfig(), str(role), (None,)))[0]
+        if first is None:
+            return raw  # an unknown role: its own error follows
+        return {**raw, "closed_loop": {**cl, "trials": {**trials, "seed": first}}}
+
+    @property
+    def trial_seeds(self) -> tuple[int, int]:
+        """Inclusive [first, last] of every closed-loop trial seed this evaluation runs (trial i: seed + i)."""
+        cl = self.closed_loop
+        most = max(cl.trials.num_trials, cl.seen_trials or 0, self.finetune_trials or 0)
+        return cl.trials.seed, cl.trials.seed + most - 1
+
+    @model_validator(mode="after")
+    def _seeds_of_the_role(self) -> EvaluateConfig:
+        if not self.closed_loop.enabled:
+            return self
+        first, last = self.trial_seeds
+        if self.seed_ranges.role_of(first, last) != self.role:
+            lo, hi = getattr(self.seed_ranges, self.role)
+            raise FieldError(
+                "closed_loop.trials.seed",
+                f"trial seeds {first}-{last} are not all {self.role} seeds (role {self.role!r}: seed_ranges."
+                f"{self.role} is {lo}-{hi}); "
+                + (
+                    "a result must not be read on seeds its recipe was tuned on"
+                    if self.role == "test"
+                    else "choose levers on tuning seeds only, never on the test range"
+                ),
+            )
         return self
 
 
@@ -744,14 +884,19 @@ class RetrainEvalConfig(Section):
     """Offline metrics (lap.eval.offline), with the same noise seeds for both models."""
     closed_loop: ClosedLoopEvalConfig | None = None
     """Closed-loop trials (lap.eval.closed_loop): the same embodiments, tasks and trial seeds for both models.
-    None: the evaluate stage's closed_loop section (its embodiments, tasks, trial counts and seeds, and the tasks'
-    own time limits), so the gate judges on the trials the evaluation reports."""
+    None: the evaluate stage's closed_loop section (its embodiments, tasks, trial counts and the tasks' own time
+    limits) on tuning seeds: promoting is a choice, and choices are made on evaluate.seed_ranges.tuning, never on
+    the test seeds the evaluation reports."""
     progress: bool = True
     """Show progress bars over the offline batches."""
 
-    def resolved(self, evaluate_closed_loop: ClosedLoopEvalConfig) -> RetrainEvalConfig:
-        """This config with closed_loop set (the evaluate stage's when None)."""
-        return self.model_copy(update={"closed_loop": self.closed_loop or evaluate_closed_loop})
+    def resolved(self, evaluate: EvaluateConfig) -> RetrainEvalConfig:
+        """This config with closed_loop set (when None, the evaluate stage's from the first tuning seed)."""
+        if self.closed_loop is not None:
+            return self
+        cl = evaluate.closed_loop
+        trials = cl.trials.model_copy(update={"seed": evaluate.seed_ranges.tuning[0]})
+        return self.model_copy(update={"closed_loop": cl.model_copy(update={"trials": trials})})
 
 
 class ClosedLoopGateConfig(Section):
@@ -895,6 +1040,7 @@ class Params(Section):
     sim: SimConfig = Field(default_factory=SimConfig)
     serve: ServeConfig = ServeConfig()
     pretrain: PretrainConfig = PretrainConfig()
+    pretrain_seeds: PretrainSeedsConfig = PretrainSeedsConfig()
     finetune: FinetuneConfig = FinetuneConfig()
     sweep: SweepConfig = SweepConfig()
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig)
@@ -906,8 +1052,26 @@ class Params(Section):
     @model_validator(mode="after")
     def _finetune_mixture_exists(self) -> Params:
         if self.finetune.mixture is not None and self.finetune.mixture not in self.data.mixtures:
-            known = sorted(self.data.mixtures)
-            raise ValueError(f"finetune.mixture {self.finetune.mixture!r} is not one of data.mixtures: {known}")
+            known = ", ".join(sorted(self.data.mixtures)) or "none"
+            raise FieldError(
+                "finetune.mixture", f"{self.finetune.mixture!r} is not one of data.mixtures (known: {known})"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _evaluated_seeds_are_trained(self) -> Params:
+        for name in self.pretrain_seeds.runs:
+            if parse_seed_run(name)[0] not in self.pretrain.methods:
+                known = list(self.pretrain.methods)
+                raise FieldError("pretrain_seeds.runs", f"{name!r}: its method is not one of pretrain.methods {known}")
+        for name in self.evaluate.seed_runs:
+            method, _ = parse_seed_run(name, field="evaluate.seed_runs")
+            if name not in self.pretrain_seeds.runs or method not in self.evaluate.methods:
+                trained, compared = list(self.pretrain_seeds.runs), list(self.evaluate.methods)
+                raise FieldError(
+                    "evaluate.seed_runs",
+                    f"{name!r} must be a run of pretrain_seeds.runs {trained} of one of evaluate.methods {compared}",
+                )
         return self
 
     @model_validator(mode="before")
@@ -984,15 +1148,37 @@ def validate_params(raw: dict[str, Any], *, source: str = "params.yaml") -> Para
         raise ConfigError(f"{source}: invalid configuration\n{format_validation_error(exc)}") from None
 
 
+def parse_yaml(text: str, source: str) -> Any:
+    """yaml.safe_load, with a syntax error as one ConfigError: `<source>: line L, column C: <problem>`."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: {_yaml_problem(exc)}") from None
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    if not isinstance(exc, yaml.MarkedYAMLError) or exc.problem_mark is None:
+        return f"not valid YAML: {' '.join(str(exc).split())}"
+    mark = exc.problem_mark
+    where = f"line {mark.line + 1}, column {mark.column + 1}"
+    context = ""
+    if exc.context and exc.context_mark is not None:
+        context = f" ({exc.context} at line {exc.context_mark.line + 1}, column {exc.context_mark.column + 1})"
+    elif exc.context:
+        context = f" ({exc.context})"
+    return f"{where}: not valid YAML: {exc.problem}{context}"
+
+
 def load_params(path: str | Path = "params.yaml") -> Params:
     """Read and validate params.yaml."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such params file")
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the params file: {exc}") from None
+    raw = parse_yaml(text, str(path)) or {}
     return validate_params(raw, source=str(path))
 
 
@@ -1017,7 +1203,7 @@ def apply_overrides(params: Params, overrides: list[str]) -> Params:
             if not isinstance(node.get(p), dict):
                 raise ConfigError(f"override {item!r}: {p!r} is not a section")
             node = node[p]
-        node[leaf] = yaml.safe_load(value)
+        node[leaf] = parse_yaml(value, f"override {item!r}: value {value!r}")
     return validate_params(raw, source="overrides")
 
 

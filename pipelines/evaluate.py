@@ -9,12 +9,15 @@ every compared method, of the blind expert (the scripted expert planning for the
 every fine-tuned checkpoint are cut into blocks of consecutive seeds and run as Ray tasks, one core each
 (lap/eval/closed_loop.py). Then per compared method: offline metrics per group and seen / unseen
 (lap/eval/offline.py) and the t-SNE of its answer embeddings; the yardsticks a model must beat offline
-(the training split's mean chunk and the zero chunk, predicted for every row); the size family offline
+(the training split's mean chunk and the zero chunk, predicted for every row; the no-motion answer and the
+training split's most frequent answer, on the rows a model decodes), with bootstrap intervals over episodes of the
+offline means and of each method's differences from its yardsticks; the size family offline
 (scaling). The trial seeds are checked to be disjoint from every recorded demonstration's seed.
 
 MLflow (experiment <prefix>-evaluate): one parent run (analyses.json) and a child per evaluated checkpoint
 (evaluation.json, embeddings, videos). Outputs under evaluate.out_dir: metrics.json (dvc metrics: per
-method, and blind_expert, mean_chunk, zero_chunk), plots/ (dvc plots CSVs), methods/<method>/
+method, and blind_expert, mean_chunk, zero_chunk, constant_text, frequent_text; offline_interval/... and
+offline_difference/... keys), plots/ (dvc plots CSVs), methods/<method>/
 (evaluation.json, embeddings.npz), videos/, analyses.json and manifest.json (the MLflow run ids, the
 stage's wall time).
 """
@@ -33,11 +36,19 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from lap.config import EvaluateConfig, Params
+from lap.config import EvaluateConfig, LanguageActionConfig, Params
 from lap.data.shard_files import load_manifest
 from lap.eval import analyses as an
 from lap.eval.closed_loop import ClosedLoopResult, PolicySource, TrialBlock, plan_blocks, run_blocks, summarize
-from lap.eval.offline import evaluate_constant_chunk, evaluate_offline, mean_training_chunk
+from lap.eval.offline import (
+    OfflineResult,
+    evaluate_constant_chunk,
+    evaluate_constant_text,
+    evaluate_offline,
+    mean_training_chunk,
+    offline_intervals,
+    trivial_texts,
+)
 from lap.eval.report import ANALYSES_FILE, EVALUATION_FILE, METHOD_ROLE, yardstick_name
 from lap.eval.runs import (
     CheckpointRef,
@@ -46,7 +57,9 @@ from lap.eval.runs import (
     finetune_checkpoints,
     flat_metrics,
     scaling_checkpoints,
+    seed_checkpoints,
 )
+from lap.eval.seeds import seed_analysis
 from lap.eval.stages import stage_seconds
 from lap.eval.tracking import EvalRuns
 from lap.tasks import task_runtime
@@ -56,6 +69,8 @@ logger = logging.getLogger("pipelines.evaluate")
 
 BLIND = "blind_expert"
 """The closed-loop yardstick: lap.sim.policies.BlindScriptedPolicy on the compared methods' trials."""
+TEXT_YARDSTICKS = ("constant_text", "frequent_text")
+"""The decode yardsticks: constant answers on the rows a model decodes (lap.eval.offline.trivial_texts)."""
 
 
 T = TypeVar("T")
@@ -100,9 +115,11 @@ def _finetune_name(ref: CheckpointRef) -> str:
 
 
 def _closed_loop(
-    compared: Sequence[CheckpointRef], finetuned: Sequence[CheckpointRef], cfg: EvaluateConfig, out: Path
-) -> dict[str, ClosedLoopResult]:
-    """Closed-loop results by name: each compared method, BLIND, and each fine-tuned checkpoint (_finetune_name)."""
+    compared: Sequence[CheckpointRef], finetuned: Sequence[CheckpointRef], cfg: EvaluateConfig, out: Path,
+    seed_refs: dict[str, CheckpointRef],
+) -> dict[str, ClosedLoopResult]:  # fmt: skip
+    """Closed-loop results by name: each compared method, each other training seed (its run name), BLIND, and
+    each fine-tuned checkpoint (_finetune_name)."""
     if not cfg.closed_loop.enabled:
         return {}
     cl = cfg.closed_loop
@@ -112,6 +129,9 @@ def _closed_loop(
         shutil.rmtree(videos, ignore_errors=True)  # no stale rollouts of an earlier run
         source = PolicySource(checkpoint=str(ref.path), use_ema=cfg.use_ema)
         plans[ref.method] = plan_blocks(ref.method, source, cl, video_dir=videos)
+    no_videos = cl.model_copy(update={"trials": cl.trials.model_copy(update={"num_videos": 0})})
+    for name, ref in seed_refs.items():  # the same trials as the method's own run
+        plans[name] = plan_blocks(ref.method, PolicySource(checkpoint=str(ref.path), use_ema=cfg.use_ema), no_videos)
     if cfg.blind_expert:  # the scripted expert does not look: no images, no videos
         blind_cfg = cl.model_copy(update={"trials": cl.trials.model_copy(update={"render": False, "num_videos": 0})})
         plans[BLIND] = plan_blocks(BLIND, PolicySource(builtin="blind"), blind_cfg)
@@ -136,6 +156,22 @@ def _closed_loop(
     }
 
 
+def _seeds(
+    compared: Sequence[CheckpointRef], seed_refs: dict[str, CheckpointRef], closed: dict[str, ClosedLoopResult],
+    cfg: EvaluateConfig,
+) -> dict[str, Any] | None:  # fmt: skip
+    """Each compared method's training seeds in closed loop (its own run is seed 0) and every pair of methods
+    compared over seeds and trials, Holm-corrected per population (lap.eval.seeds); None without closed loop."""
+    if not closed:
+        return None
+    runs = {ref.method: [(ref.training_seed, closed[ref.method])] for ref in compared}
+    for name, ref in seed_refs.items():
+        runs[ref.method].append((ref.training_seed, closed[name]))
+    doc = seed_analysis(runs, resamples=cfg.offline.bootstrap_resamples, seed=cfg.offline.seed,
+                        confidence=cfg.confidence)  # fmt: skip
+    return doc | {"runs": {name: ref.method for name, ref in seed_refs.items()}}
+
+
 def _check_language_action(refs: Sequence[CheckpointRef], params: Params) -> None:
     """Each checkpoint is evaluated with its own language_action settings; a params file that sets another value
     is refused before any work (lap.train.checkpoint.checkpoint_language_action)."""
@@ -146,11 +182,21 @@ def _check_language_action(refs: Sequence[CheckpointRef], params: Params) -> Non
 
 
 def check_trial_seeds(cfg: EvaluateConfig) -> dict[str, Any]:
-    """The closed-loop trial seeds must differ from every recorded demonstration's (cfg.sim_dir's episode_seeds):
-    a trial that starts where a demonstration started would test memory, not the policy."""
-    cl = cfg.closed_loop
-    most = max(cl.trials.num_trials, cl.seen_trials or 0, cfg.finetune_trials or 0)
-    trial = set(range(cl.trials.seed, cl.trials.seed + most))
+    """The three seed ranges, checked before any trial runs: every trial seed lies in the range of the
+    evaluation's role (evaluate.role: test for the tables reported as results, tuning for choosing a lever;
+    EvaluateConfig refuses it at load, this refuses it again for a config built otherwise), and differs from
+    every recorded demonstration's (cfg.sim_dir's episode_seeds): a trial that starts where a demonstration
+    started would test memory, not the policy."""
+    first, last = cfg.trial_seeds
+    role = cfg.seed_ranges.role_of(first, last)
+    if role != cfg.role:
+        lo, hi = getattr(cfg.seed_ranges, cfg.role)
+        raise ValueError(
+            f"evaluate.closed_loop.trials.seed: trial seeds {first}-{last} are {role or 'outside both'} seeds, but "
+            f"evaluate.role is {cfg.role!r} (evaluate.seed_ranges.{cfg.role}: {lo}-{hi}); results are read on test "
+            "seeds only, levers are chosen on tuning seeds only"
+        )
+    trial = set(range(first, last + 1))
     recorded: set[int] = set()
     sim_dir = Path(cfg.sim_dir) if cfg.sim_dir else None
     for meta in sorted(sim_dir.glob("*/meta/lap.json")) if sim_dir and sim_dir.is_dir() else []:
@@ -161,7 +207,8 @@ def check_trial_seeds(cfg: EvaluateConfig) -> dict[str, Any]:
             f"evaluate.closed_loop.trials.seed: trial seeds {shared[:5]} are also recorded demonstrations' seeds "
             f"(under {sim_dir}); move trials.seed so the trials start from states no demonstration started from"
         )
-    return {"trial_seeds": [min(trial), max(trial)], "recorded_seeds_checked": len(recorded), "sim_dir": cfg.sim_dir}
+    return {"trial_seeds": [first, last], "role": cfg.role, "seed_ranges": cfg.seed_ranges.model_dump(mode="json"),
+            "recorded_seeds_checked": len(recorded), "sim_dir": cfg.sim_dir}  # fmt: skip
 
 
 # -- per method: offline, t-SNE, the record --------------------------------------------------------------------
@@ -197,11 +244,15 @@ def _offline_part(ref: CheckpointRef, cfg: EvaluateConfig, out: Path) -> dict[st
 
 
 def _offline_parts(
-    compared: Sequence[CheckpointRef], cfg: EvaluateConfig, out: Path
+    compared: Sequence[CheckpointRef], cfg: EvaluateConfig, out: Path, lang: LanguageActionConfig
 ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
-    """Every compared method's offline part, then the constant-chunk yardsticks at every horizon they predict."""
+    """Every compared method's offline part with its intervals over episodes, then the offline yardsticks (constant
+    chunks at every horizon the methods predict, constant answers)."""
     parts = {ref.method: _offline_part(ref, cfg, out) for ref in compared}
-    return parts, _constant_chunks(cfg, [p["action_horizon"] for p in parts.values()])
+    constant = _constant_chunks(cfg, [p["action_horizon"] for p in parts.values()], lang)
+    for part in parts.values():
+        part["intervals"] = _method_intervals(part, constant, cfg)
+    return parts, constant
 
 
 def _compared(
@@ -213,6 +264,7 @@ def _compared(
         record = evaluation_record(ref, num_parameters=part["num_parameters"], offline=part["offline"],
                                    closed_loop=closed, tsne=part["tsne"], weights=part["weights"],
                                    action_horizon=part["action_horizon"])  # fmt: skip
+        record["offline_intervals"] = part["intervals"]
         path = _write_json(folder / EVALUATION_FILE, record)
         ml.log(run_id, flat_metrics(record), [path, *part["files"]])
         if videos.is_dir():
@@ -222,10 +274,14 @@ def _compared(
     return record
 
 
-def _constant_chunks(cfg: EvaluateConfig, horizons: Sequence[int]) -> dict[str, dict[str, Any]]:
-    """What a policy must beat offline: the training split's mean chunk and the zero (mid-range) chunk predicted
-    for every row; also over the first H steps only for each shorter horizon a compared model predicts
-    (`mean_chunk_h4`, ...: lap.eval.report.yardstick_name), so that each is read against its own steps."""
+def _constant_chunks(
+    cfg: EvaluateConfig, horizons: Sequence[int], lang: LanguageActionConfig
+) -> dict[str, dict[str, Any]]:
+    """What a policy must beat offline, scored on the methods' rows (`result`: its OfflineResult): the training
+    split's mean chunk and the zero (mid-range) chunk predicted for every row, also over the first H steps only for
+    each shorter horizon a compared model predicts (`mean_chunk_h4`, ...: lap.eval.report.yardstick_name), so that
+    each is read against its own steps; and the constant answers (TEXT_YARDSTICKS, lap.eval.offline.trivial_texts)
+    on the rows a model decodes."""
     import numpy as np
 
     from lap.language_action import NormStats
@@ -236,25 +292,64 @@ def _constant_chunks(cfg: EvaluateConfig, horizons: Sequence[int]) -> dict[str, 
     for h in sorted({len(mean), *(min(h, len(mean)) for h in horizons)}, reverse=True):
         for base, chunk in (("mean_chunk", mean), ("zero_chunk", np.zeros_like(mean))):
             result = evaluate_constant_chunk(chunk, norm, cfg.shards_dir, cfg.offline, horizon=h)
-            out[yardstick_name(base, h, len(mean))] = {"offline": result.to_dict(), "action_horizon": h}
+            out[yardstick_name(base, h, len(mean))] = {"result": result, "action_horizon": h}
+    for name, text in trivial_texts(cfg.shards_dir, lang).items():
+        out[name] = {"result": evaluate_constant_text(text, cfg.shards_dir, cfg.offline, lang), "text": text}
     return out
 
 
-def _yardsticks(constant: dict[str, dict[str, Any]], blind: ClosedLoopResult | None) -> dict[str, dict[str, Any]]:
-    """The constant chunks offline and, in closed loop, the blind expert on the same trials."""
-    out = dict(constant)
+def _intervals(result: OfflineResult, against: dict[str, dict[str, OfflineResult]], cfg: EvaluateConfig) -> dict:
+    return offline_intervals(result, against, resamples=cfg.offline.bootstrap_resamples, seed=cfg.offline.seed,
+                             confidence=cfg.confidence)  # fmt: skip
+
+
+def _method_intervals(part: dict[str, Any], constant: dict[str, dict[str, Any]], cfg: EvaluateConfig) -> dict:
+    """A method's offline intervals over episodes, and of its differences from the mean chunk over its own steps
+    (action_l2, action_mse) and from the constant answers (decode_direction_accuracy), on the same rows."""
+    mean = yardstick_name("mean_chunk", part["action_horizon"], constant["mean_chunk"]["action_horizon"])
+    against = {m: {mean: constant[mean]["result"]} for m in ("action_l2", "action_mse")}
+    against["decode_direction_accuracy"] = {n: constant[n]["result"] for n in TEXT_YARDSTICKS}
+    return _intervals(part["offline"], against, cfg)
+
+
+def _yardsticks(
+    constant: dict[str, dict[str, Any]], blind: ClosedLoopResult | None, cfg: EvaluateConfig
+) -> dict[str, dict[str, Any]]:
+    """The offline yardsticks (JSON: offline metrics, their intervals over episodes) and, in closed loop, the blind
+    expert on the same trials."""
+    out = {}
+    for name, doc in constant.items():
+        extra = {k: v for k, v in doc.items() if k != "result"}
+        intervals = _intervals(doc["result"], {}, cfg)
+        out[name] = {"offline": doc["result"].to_dict(), **extra, "offline_intervals": intervals}
     if blind is not None:
         out[BLIND] = {"closed_loop": blind.to_dict()}
     return out
 
 
+def _interval_metrics(intervals: dict[str, Any] | None) -> dict[str, float]:
+    """metrics.json keys of the offline intervals: offline_interval/{seen,unseen}/<metric>/{low,high} and
+    offline_difference/{seen,unseen}/<metric>/<yardstick>/{estimate,low,high} (none where an interval is None)."""
+    out: dict[str, float] = {}
+    for which in ("seen", "unseen"):
+        for metric, iv in ((intervals or {}).get(which) or {}).items():
+            if iv:
+                out |= {f"offline_interval/{which}/{metric}/{k}": iv[k] for k in ("low", "high")}
+        for metric, by_name in ((intervals or {}).get("differences", {}).get(which) or {}).items():
+            for name, iv in by_name.items():
+                keys = ("estimate", "low", "high") if iv else ()
+                out |= {f"offline_difference/{which}/{metric}/{name}/{k}": iv[k] for k in keys}
+    return out
+
+
 def _yardstick_metrics(name: str, doc: dict[str, Any]) -> dict[str, float]:
-    """metrics.json keys of a yardstick: offline/{seen,unseen}/... or closed_loop/{seen,unseen,...}/..."""
+    """metrics.json keys of a yardstick: offline/{seen,unseen}/... or closed_loop/{seen,unseen,...}/..., and its
+    offline intervals (_interval_metrics)."""
     record = {"offline": doc.get("offline") or {"seen": {}, "unseen": {}, "groups": []}}
     record["closed_loop"] = doc.get("closed_loop")
     flat = flat_metrics(record)
     keep = ("offline/seen/", "offline/unseen/", "closed_loop/")
-    return {k: v for k, v in flat.items() if k.startswith(keep)}
+    return {k: v for k, v in flat.items() if k.startswith(keep)} | _interval_metrics(doc.get("offline_intervals"))
 
 
 def _scaling(families: dict[str, list[CheckpointRef]], cfg: EvaluateConfig, ml: EvalRuns) -> list[dict[str, Any]]:
@@ -339,6 +434,7 @@ def _dvc_outputs(out: Path, records: dict[str, dict], analyses: dict[str, Any]) 
     for method, rec in records.items():
         summary = flat_metrics(rec).items()
         metrics[method] = {k: v for k, v in summary if k.split("/")[1] in ("seen", "unseen") or k.startswith("tsne/")}
+        metrics[method] |= _interval_metrics(rec.get("offline_intervals"))
         for which in ("seen", "unseen"):
             offline_rows.append({"method": method, "embodiments": which, **rec["offline"][which]})
         for t in (rec.get("closed_loop") or {}).get("tasks", []):
@@ -374,9 +470,11 @@ def run(params: Params) -> dict[str, Any]:
         torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out_dir)
     compared = compared_checkpoints(cfg.pretrain_dir, cfg.methods, cfg.preset)
+    seed_refs = seed_checkpoints(cfg.pretrain_dir, cfg.seed_runs, cfg.preset)
     families = scaling_checkpoints(cfg.pretrain_dir, cfg.scaling_presets)
     finetuned = finetune_checkpoints(cfg.finetune_dir)
-    every = compared + [r for f in families.values() for r in f] + [r for run in finetuned for r in run]
+    every = compared + list(seed_refs.values()) + [r for f in families.values() for r in f]
+    every += [r for run in finetuned for r in run]
     _check_language_action(every, params)
     seeds = check_trial_seeds(cfg) if cfg.closed_loop.enabled else None
     dataset = ",".join(sorted(load_manifest(cfg.shards_dir)["mixture"]))
@@ -388,15 +486,15 @@ def run(params: Params) -> dict[str, Any]:
         cl = cfg.closed_loop
         with task_runtime(cl.executor, cl.num_cpus):
             closed, (parts, constant) = _beside(
-                lambda: _closed_loop(compared, _finetune_refs(finetuned), cfg, out),
-                lambda: _offline_parts(compared, cfg, out),
+                lambda: _closed_loop(compared, _finetune_refs(finetuned), cfg, out, seed_refs),
+                lambda: _offline_parts(compared, cfg, out, params.language_action),
                 threaded=cl.enabled and cl.executor == "ray",
             )
         records = {
             ref.method: _compared(ml.with_experiment(ref), cfg, out, ml, closed.get(ref.method), parts[ref.method])
             for ref in compared
         }
-        yardsticks = _yardsticks(constant, closed.get(BLIND))
+        yardsticks = _yardsticks(constant, closed.get(BLIND), cfg)
         data_rows, compute_rows = _finetuned(finetuned, closed, ml)
         analyses = {
             "methods": list(cfg.methods),
@@ -405,6 +503,7 @@ def run(params: Params) -> dict[str, Any]:
             "compute_efficiency": compute_rows,
             "scaling": _scaling(families, cfg, ml),
             "trial_seeds": seeds,
+            "seeds": _seeds(compared, seed_refs, closed, cfg),
             "stage_seconds": stage_seconds(params) | {"evaluate": round(time.perf_counter() - started, 1)},
             "config": cfg.model_dump(mode="json"),
         }

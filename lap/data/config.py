@@ -115,6 +115,10 @@ class DataConfig(Section):
     """Embodiments written only to evaluation shards, besides episodes flagged `held_out` in meta/lap.json."""
     val_fraction: float = Field(0.025, ge=0, lt=1)
     """Fraction of the non-held-out episodes, chosen by a hash of the episode id, that form the validation split."""
+    val_episodes: int = Field(0, ge=0)
+    """Besides val_fraction: the episodes of each LeRobot dataset (one arm and task of the simulator) with the
+    smallest split hash form the validation split, this many per dataset, so the offline metrics of every arm
+    rest on whole episodes (their intervals resample episodes). RLDS sources use val_fraction only."""
     split_seed: int = 0
     """Seed of the episode hash behind the validation split."""
     block_episodes: int = Field(32, gt=0)

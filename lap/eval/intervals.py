@@ -18,13 +18,16 @@ Notation: K ~ Bin(n, p); F_p(t) = P(K + U <= t) = P(K < j) + (t - j) P(K = j) wi
 piecewise linear on [0, n + 1]; G_p the same for Bin(n - 1, p). Every solver is a vectorized
 bisection over p (monotone residuals, 60 halvings: |error| < 1e-15). Legend: M values solved at once,
 J = n + 1 outcomes.
+
+Offline metrics are means over correlated rows, not binomial counts: their intervals (end of this file) are a
+percentile bootstrap that resamples episodes (`paired_episode_bootstrap`), approximate rather than exact.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import numpy as np
@@ -273,3 +276,93 @@ def estimate_success(
         umau_high=umau_high,
         u=float(u),
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# Offline metrics: the bootstrap over episodes
+# --------------------------------------------------------------------------------------------------
+#
+# The rows of one episode are consecutive windows of one demonstration: strongly correlated, so a bootstrap
+# over rows would treat ~100 rows of 2 episodes as 100 independent draws. The unit resampled is the episode
+# (a cluster bootstrap): draw E episodes with replacement from the E observed, take every row of each draw,
+# and recompute the pooled mean over rows (sum of the drawn rows' values / their count, the point estimate's
+# own formula). The interval is the percentile interval of those resampled means. Legend: N rows, E episodes,
+# R resamples.
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BootstrapInterval:
+    """A mean over rows with its percentile interval from resampling episodes."""
+
+    estimate: float
+    low: float
+    high: float
+    confidence: float
+    episodes: int
+    rows: int
+    resamples: int
+
+    def excludes_zero(self) -> bool:
+        return self.low > 0.0 or self.high < 0.0
+
+    def to_dict(self) -> dict[str, float | int]:
+        return dataclasses.asdict(self)
+
+
+def _episode_index(episodes_N: Sequence[str]) -> tuple[np.ndarray, int]:
+    names, index_N = np.unique(np.asarray(episodes_N, dtype=str), return_inverse=True)
+    return index_N, len(names)
+
+
+def episode_resamples(num_episodes: int, resamples: int, seed: int) -> np.ndarray:
+    """int [R, E]: how often each episode is drawn in each resample (E draws with replacement out of E)."""
+    if resamples < 1:
+        raise ValueError(f"bootstrap resamples must be >= 1, got {resamples}")
+    draws_RE = np.random.default_rng(seed).integers(0, num_episodes, size=(resamples, num_episodes))
+    flat = (draws_RE + num_episodes * np.arange(resamples)[:, None]).ravel()  # resample r's bins start at r E
+    return np.bincount(flat, minlength=resamples * num_episodes).reshape(resamples, num_episodes)
+
+
+def paired_episode_bootstrap(
+    a_N: np.ndarray,
+    b_N: np.ndarray | None,
+    episodes_N: Sequence[str],
+    *,
+    resamples: int,
+    seed: int,
+    confidence: float = DEFAULT_CONFIDENCE,
+) -> BootstrapInterval | None:
+    """mean(a) - mean(b) over the rows where both are finite (b None: mean(a) alone), with its percentile interval
+    from resampling episodes; both means are taken over the same drawn rows, so the interval is paired. None when
+    fewer than 2 episodes have such rows (one episode gives no spread between episodes)."""
+    a_N = np.asarray(a_N, dtype=np.float64)
+    b_N = np.zeros_like(a_N) if b_N is None else np.asarray(b_N, dtype=np.float64)
+    if not (a_N.shape == b_N.shape == (len(episodes_N),)):
+        raise ValueError(f"bootstrap: values {a_N.shape}, {b_N.shape} and episodes [{len(episodes_N)}] must be [N]")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    keep = np.isfinite(a_N) & np.isfinite(b_N)
+    index_N, num = _episode_index(np.asarray(episodes_N, dtype=str)[keep])
+    if num < 2:
+        return None
+    diff_N = a_N[keep] - b_N[keep]
+    sums_E = np.bincount(index_N, weights=diff_N, minlength=num)
+    counts_E = np.bincount(index_N, minlength=num).astype(np.float64)
+    weights_RE = episode_resamples(num, resamples, seed)
+    means_R = (weights_RE @ sums_E) / (weights_RE @ counts_E)  # every episode here has >= 1 row: no 0 / 0
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(means_R, [tail, 1.0 - tail])
+    return BootstrapInterval(estimate=float(diff_N.mean()), low=float(low), high=float(high), confidence=confidence,
+                             episodes=num, rows=int(keep.sum()), resamples=resamples)  # fmt: skip
+
+
+def episode_bootstrap(
+    values_N: np.ndarray,
+    episodes_N: Sequence[str],
+    *,
+    resamples: int,
+    seed: int,
+    confidence: float = DEFAULT_CONFIDENCE,
+) -> BootstrapInterval | None:
+    """The mean of the finite values over rows, with its percentile interval from resampling episodes."""
+    return paired_episode_bootstrap(values_N, None, episodes_N, resamples=resamples, seed=seed, confidence=confidence)

@@ -14,6 +14,11 @@ holds a held-out embodiment (unseen). From the first `max_samples_per_split` rob
 - embeddings for the t-SNE: LapModel.answer_embeddings (mean pre-logits over the answer tokens) of
   the first `tsne_samples` rows of the group (variants with answer tokens).
 
+Each pooled population (seen, unseen) also keeps the per-row values of ROW_METRICS with every row's episode
+(`RowValues`), for the bootstrap over episodes (`offline_intervals`). The yardsticks a model is read against are
+scored on exactly the same rows: constant chunks (`evaluate_constant_chunk`) and constant answers
+(`evaluate_constant_text`: the no-motion text, the training split's most frequent text, `trivial_texts`).
+
 True chunks are the shards' normalized chunks, clipped to [-1, 1] when they were written, so the
 physical errors compare against the unnormalized clipped truth. Legend: B batch, A horizon, D 7, W width.
 """
@@ -23,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -35,8 +40,9 @@ from lap.config import LanguageActionConfig, OfflineEvalConfig
 from lap.data.collate import Collator, target_format_for
 from lap.data.rows import row_to_sample
 from lap.data.shard_files import iter_rows, load_manifest
+from lap.eval.intervals import BootstrapInterval, paired_episode_bootstrap
 from lap.eval.metrics import Sums, chunk_errors, decode_scores, physical_errors
-from lap.language_action import LapText, NormStats, unnormalize
+from lap.language_action import LapText, NormStats, motion_to_text, unnormalize
 from lap.language_action.targets import Vla0Digits
 from lap.model.flow import sample_time
 from lap.model.losses import answer_rows
@@ -48,6 +54,8 @@ PAD_MULTIPLE = 16
 """Text padding of evaluation batches: their longest sequence rounded up to this (lap.data.collate.Collator)."""
 SEEN_SPLIT = "val"
 UNSEEN_PREFIX = "eval/"
+ROW_METRICS = ("action_l2", "action_mse", "decode_direction_accuracy")
+"""The offline metrics whose per-row values are kept (`RowValues`) for intervals over episodes."""
 
 
 class EvalPolicy(Protocol):
@@ -91,12 +99,39 @@ class Embeddings:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class RowValues:
+    """Per-row values of ROW_METRICS over a population's rows in read order, with each row's id and episode.
+
+    Every method and yardstick reads the same rows in the same order, so equal `rows` pair them row by row."""
+
+    rows: tuple[str, ...]  # split/dataset/embodiment/index in the group
+    episodes: tuple[str, ...]  # dataset/embodiment/episode_id
+    values: dict[str, np.ndarray]  # metric -> float64 [N], NaN where it was not computed (a row not decoded)
+
+    @classmethod
+    def empty(cls) -> RowValues:
+        return cls(rows=(), episodes=(), values={m: np.zeros(0) for m in ROW_METRICS})
+
+    @classmethod
+    def of_group(cls, split: str, members: Sequence[LASample], values: dict[str, np.ndarray]) -> RowValues:
+        rows = tuple(f"{split}/{s.dataset}/{s.embodiment}/{i}" for i, s in enumerate(members))
+        episodes = tuple(f"{s.dataset}/{s.embodiment}/{s.episode_id}" for s in members)
+        full = {m: np.asarray(values.get(m, np.full(len(members), np.nan)), np.float64) for m in ROW_METRICS}
+        return cls(rows=rows, episodes=episodes, values=full)
+
+    def concat(self, other: RowValues) -> RowValues:
+        values = {m: np.concatenate([self.values[m], other.values[m]]) for m in ROW_METRICS}
+        return RowValues(rows=self.rows + other.rows, episodes=self.episodes + other.episodes, values=values)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class OfflineResult:
     groups: tuple[GroupResult, ...]
     seen: dict[str, float | None]  # pooled over the seen groups' samples
     unseen: dict[str, float | None]
     skipped_vqa_rows: dict[str, int]  # split -> VQA rows passed over
     embeddings: Embeddings | None
+    row_values: dict[str, RowValues] = dataclasses.field(default_factory=dict)  # "seen" / "unseen"
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -164,11 +199,21 @@ class _GroupEval:
         self.sums = Sums()
         self.embeddings: list[np.ndarray] = []
         self.decoded = 0
+        self.per_row: dict[str, list[float]] = {m: [] for m in ROW_METRICS}  # NaN where not computed
+
+    def _keep_rows(self, start: int, values: dict[str, np.ndarray]) -> None:
+        """Per-row values of the batch's rows from `start` (its first rows, for the decoded ones)."""
+        for name in ROW_METRICS:
+            if name in values:
+                v = np.asarray(values[name], dtype=np.float64)
+                self.per_row[name][start : start + len(v)] = v.tolist()
 
     def batch(self, samples: Sequence[LASample], seed: int) -> None:
         model, mc = self.policy.model, self.policy.model.config
         device = next(model.parameters()).device
         batch = self.collator.collate(samples).to(device)
+        for column in self.per_row.values():
+            column.extend([float("nan")] * len(samples))
         # Noise and flow times from the batch's seed (CPU generator: the same numbers on any device).
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -219,7 +264,9 @@ class _GroupEval:
         pred = pred_BAD.float().cpu().numpy()
         true = batch.actions[:, : pred.shape[1]].float().cpu().numpy()  # VLA-0 predicts the first 10 steps
         stats = self.policy.norm_stats["actions"]
-        self.sums.add(chunk_errors(pred, true))
+        errors = chunk_errors(pred, true)
+        self.sums.add(errors)
+        self._keep_rows(len(self.per_row["action_l2"]) - len(pred), errors)
         self.sums.add(physical_errors(unnormalize(pred, stats), unnormalize(true, stats)))
 
     def _decode(self, batch: Batch, samples: Sequence[LASample]) -> None:
@@ -229,7 +276,9 @@ class _GroupEval:
         ids = self.policy.model.generate(sub, max_new_tokens=self.cfg.decode_max_tokens).cpu().tolist()
         texts = [self.policy.tokenizer.decode(row).strip() for row in ids]
         truth = np.stack([s.motion for s in samples[:take]])
-        self.sums.add(decode_scores(texts, truth, self.lang))
+        scores = decode_scores(texts, truth, self.lang)
+        self.sums.add(scores)
+        self._keep_rows(len(self.per_row["action_l2"]) - len(samples), scores)
         self.decoded += take
 
 
@@ -258,6 +307,7 @@ def evaluate_offline(
     policy.model.eval()
     collator = make_collator(policy, shards_dir, lang)
     groups, pooled, skipped = [], {True: Sums(), False: Sums()}, {}
+    rows = {True: RowValues.empty(), False: RowValues.empty()}
     vectors, labels, seen_flags = [], [], []
     for split in evaluation_splits(shards_dir):
         samples, skipped[split] = read_split(shards_dir, split, cfg.max_samples_per_split)
@@ -273,6 +323,8 @@ def evaluate_offline(
                             num_samples=len(members), metrics=ev.sums.means())
             )  # fmt: skip
             pooled[seen] = pooled[seen].merge(ev.sums)
+            per_row = {m: np.asarray(v, np.float64) for m, v in ev.per_row.items()}
+            rows[seen] = rows[seen].concat(RowValues.of_group(split, members, per_row))
             for e in ev.embeddings:
                 vectors.append(e)
                 labels += [embodiment] * len(e)
@@ -291,6 +343,7 @@ def evaluate_offline(
         unseen=pooled[False].means(),
         skipped_vqa_rows=skipped,
         embeddings=embeddings,
+        row_values={"seen": rows[True], "unseen": rows[False]},
     )
 
 
@@ -313,23 +366,20 @@ def mean_training_chunk(shards_dir: str | Path, max_rows: int | None = None) -> 
     return (total / n).reshape(-1, ACTION_DIM).astype(np.float32)
 
 
-def evaluate_constant_chunk(
-    chunk_AD: np.ndarray, norm: NormStats, shards_dir: str | Path, cfg: OfflineEvalConfig, *, horizon: int | None = None
-) -> OfflineResult:
-    """The chunk errors (normalized and physical) of predicting `chunk_AD` (normalized) for every row, on the same
-    rows, groups and pooling as evaluate_offline: the yardstick a model's offline error is read against.
-    `horizon` scores the first steps only (a model with a shorter chunk, VLA-0's, is read against the same)."""
+def _constant_answer(
+    shards_dir: str | Path, cfg: OfflineEvalConfig,
+    score: Callable[[Sequence[LASample]], tuple[Sums, dict[str, np.ndarray]]],
+) -> OfflineResult:  # fmt: skip
+    """An answer that ignores the observation, scored on evaluate_offline's rows, groups and pooling: `score`
+    gives a group's sums and its per-row values (the intervals' rows)."""
     groups, pooled, skipped = [], {True: Sums(), False: Sums()}, {}
-    stats = norm["actions"]
+    rows = {True: RowValues.empty(), False: RowValues.empty()}
     for split in evaluation_splits(shards_dir):
         samples, skipped[split] = read_split(shards_dir, split, cfg.max_samples_per_split)
         seen = split == SEEN_SPLIT
         for (dataset, embodiment), members in _groups(samples).items():
-            sums = Sums()
-            true = np.stack([s.actions for s in members]).astype(np.float64)[:, :horizon]
-            pred = np.broadcast_to(np.asarray(chunk_AD, np.float64)[: true.shape[1]], true.shape)
-            sums.add(chunk_errors(pred, true))
-            sums.add(physical_errors(unnormalize(pred, stats), unnormalize(true, stats)))
+            sums, per_row = score(members)
+            rows[seen] = rows[seen].concat(RowValues.of_group(split, members, per_row))
             groups.append(GroupResult(split=split, dataset=dataset, embodiment=embodiment, seen=seen,
                                       num_samples=len(members), metrics=sums.means()))  # fmt: skip
             pooled[seen] = pooled[seen].merge(sums)
@@ -339,4 +389,120 @@ def evaluate_constant_chunk(
         unseen=pooled[False].means(),
         skipped_vqa_rows=skipped,
         embeddings=None,
+        row_values={"seen": rows[True], "unseen": rows[False]},
     )
+
+
+def evaluate_constant_chunk(
+    chunk_AD: np.ndarray, norm: NormStats, shards_dir: str | Path, cfg: OfflineEvalConfig, *, horizon: int | None = None
+) -> OfflineResult:
+    """The chunk errors (normalized and physical) of predicting `chunk_AD` (normalized) for every row, on the same
+    rows, groups and pooling as evaluate_offline: the yardstick a model's offline error is read against.
+    `horizon` scores the first steps only (a model with a shorter chunk, VLA-0's, is read against the same)."""
+    stats = norm["actions"]
+
+    def score(members: Sequence[LASample]) -> tuple[Sums, dict[str, np.ndarray]]:
+        sums = Sums()
+        true = np.stack([s.actions for s in members]).astype(np.float64)[:, :horizon]
+        pred = np.broadcast_to(np.asarray(chunk_AD, np.float64)[: true.shape[1]], true.shape)
+        errors = chunk_errors(pred, true)
+        sums.add(errors)
+        sums.add(physical_errors(unnormalize(pred, stats), unnormalize(true, stats)))
+        return sums, errors
+
+    return _constant_answer(shards_dir, cfg, score)
+
+
+# -- answers that ignore the observation: what a model's decode scores must beat ------------------------------
+
+
+def training_answers(shards_dir: str | Path, lang: LanguageActionConfig, max_rows: int | None = None) -> dict[str, Any]:
+    """The train split's robot rows' language-action texts (the first max_rows rows in file order; all when None):
+    the counts of each text and how many state an open gripper (motion gripper >= lang.gripper_threshold)."""
+    files = load_manifest(shards_dir)["splits"]["train"]["files"]
+    counts: dict[str, int] = {}
+    rows = opened = 0
+    for row in iter_rows(Path(shards_dir), files, ["target_text", "motion", "is_vqa"], max_rows or 2**62):
+        if row["is_vqa"]:
+            continue
+        counts[row["target_text"]] = counts.get(row["target_text"], 0) + 1
+        opened += float(row["motion"][6]) >= lang.gripper_threshold
+        rows += 1
+    if not rows:
+        raise ValueError(f"{shards_dir}: the train split has no robot rows whose texts to count")
+    return {"counts": counts, "rows": rows, "open_gripper_rows": opened}
+
+
+def trivial_texts(shards_dir: str | Path, lang: LanguageActionConfig, max_rows: int | None = None) -> dict[str, str]:
+    """The two constant answers a model's decode scores are read against, both chosen on the train split only:
+    constant_text: the text the encoder writes for zero motion, with the gripper state the train texts state most
+    often (open on a tie); frequent_text: the train split's most frequent text (the alphabetically first on a tie).
+    """
+    answers = training_answers(shards_dir, lang, max_rows)
+    gripper = 1.0 if 2 * answers["open_gripper_rows"] >= answers["rows"] else 0.0
+    still = motion_to_text(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, gripper]), lang)
+    frequent = min(answers["counts"].items(), key=lambda kv: (-kv[1], kv[0]))[0]
+    return {"constant_text": str(still), "frequent_text": frequent}
+
+
+def evaluate_constant_text(
+    text: str, shards_dir: str | Path, cfg: OfflineEvalConfig, lang: LanguageActionConfig
+) -> OfflineResult:
+    """The decode scores of answering `text` on every row a model decodes (the first `decode_samples` rows of each
+    group of evaluate_offline's rows), against the same true motions, pooled the same way."""
+
+    def score(members: Sequence[LASample]) -> tuple[Sums, dict[str, np.ndarray]]:
+        sums, decoded = Sums(), members[: cfg.decode_samples]
+        if not decoded:
+            return sums, {}
+        scores = decode_scores([text] * len(decoded), np.stack([s.motion for s in decoded]), lang)
+        sums.add(scores)
+        pad = np.full(len(members) - len(decoded), np.nan)
+        return sums, {m: np.concatenate([v, pad]) for m, v in scores.items()}
+
+    return _constant_answer(shards_dir, cfg, score)
+
+
+# -- intervals over episodes -----------------------------------------------------------------------------------
+
+
+def _paired_rows(mine: RowValues, theirs: RowValues, what: str) -> None:
+    if mine.rows != theirs.rows:
+        raise ValueError(f"offline intervals: {what} was scored on other rows than the method ({len(theirs.rows)} "
+                         f"against {len(mine.rows)}); the yardsticks must read evaluate_offline's rows")  # fmt: skip
+
+
+def offline_intervals(
+    result: OfflineResult,
+    against: dict[str, dict[str, OfflineResult]],
+    *,
+    resamples: int,
+    seed: int,
+    confidence: float,
+) -> dict[str, Any]:
+    """Bootstrap intervals over episodes (lap.eval.intervals.paired_episode_bootstrap) of each ROW_METRICS mean,
+    per population, and of its paired difference (result - yardstick, on the same rows) against each yardstick of
+    `against` (metric -> yardstick name -> its OfflineResult). The same seed for every metric and method, so every
+    mean over one set of episodes is resampled with the same draws. An interval is None with < 2 episodes."""
+    out: dict[str, Any] = {"confidence": confidence, "resamples": resamples, "seed": seed, "unit": "episode"}
+    out["differences"] = {}
+    for which, mine in result.row_values.items():
+        means, diffs = {}, {}
+        for metric in ROW_METRICS:
+            values = mine.values[metric]
+            if not np.isfinite(values).any():
+                continue
+            means[metric] = _as_dict(paired_episode_bootstrap(values, None, mine.episodes, resamples=resamples,
+                                                              seed=seed, confidence=confidence))  # fmt: skip
+            for name, yard in against.get(metric, {}).items():
+                theirs = yard.row_values[which]
+                _paired_rows(mine, theirs, f"{which} {metric} of {name}")
+                diffs.setdefault(metric, {})[name] = _as_dict(paired_episode_bootstrap(
+                    values, theirs.values[metric], mine.episodes, resamples=resamples, seed=seed,
+                    confidence=confidence))  # fmt: skip
+        out[which], out["differences"][which] = means, diffs
+    return out
+
+
+def _as_dict(interval: BootstrapInterval | None) -> dict[str, Any] | None:
+    return None if interval is None else interval.to_dict()

@@ -4,12 +4,18 @@ Trial i of an (embodiment, task) has the same seed, hence the same initial state
 policy, so two policies' trials pair up; only the discordant pairs carry information. With b trials only
 the first policy ("challenger") solved and c only the second ("champion"), H0 "no difference" gives
 b ~ Bin(b + c, 1/2): McNemar's exact test, one-sided (the retraining gate) or two-sided (the report).
+
+The report tests a family of such pairs at once and corrects it with Holm's step-down method (`holm`), which
+controls the family-wise error rate at alpha under any dependence between the tests (Holm 1979).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 from lap.eval.closed_loop import ClosedLoopResult
 from lap.eval.intervals import clopper_pearson_bound
@@ -85,3 +91,19 @@ def pair_trials(challenger: ClosedLoopResult, champion: ClosedLoopResult, popula
         challenger_only=sum(mine[k] and not theirs[k] for k in mine),
         champion_only=sum(theirs[k] and not mine[k] for k in mine),
     )
+
+
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the order given: with p_(1) <= ... <= p_(m) sorted ascending,
+    adjusted p_(i) = max over j <= i of min(1, (m - j + 1) p_(j)). Rejecting where adjusted < alpha controls the
+    family-wise error rate at alpha (the same decisions as comparing p_(i) with alpha / (m - i + 1) in turn and
+    stopping at the first that fails). Ties keep their given order (they get the same adjusted value)."""
+    p = np.asarray(p_values, dtype=np.float64)
+    if p.ndim != 1 or np.any(~np.isfinite(p)) or np.any((p < 0) | (p > 1)):
+        raise ValueError(f"holm: expected a list of p-values in [0, 1], got {list(p_values)}")
+    m = len(p)
+    order = np.argsort(p, kind="stable")
+    stepped = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = stepped
+    return out.tolist()

@@ -30,8 +30,12 @@ YARDSTICKS = {
     "blind_expert": "scripted expert planning for the cube at its nominal place (no vision)",
     "mean_chunk": "the training split's mean normalized chunk, for every row",
     "zero_chunk": "the zero (mid-range) normalized chunk, for every row",
+    "constant_text": "the no-motion answer (gripper as the train texts state most often), on every decoded row",
+    "frequent_text": "the train split's most frequent language-action, on every decoded row",
 }
 """What each yardstick row is (the evaluate stage's analyses.json `yardsticks`; `<name>_h<N>`: its first N steps)."""
+ALPHA = 0.05
+"""Family-wise error rate of the closed-loop comparisons (Holm-corrected) and 1 - the offline intervals' level."""
 SUMMARY_METRICS = ("flow_loss", "ce_loss", "token_accuracy", "action_l2", "translation_error_m", "decode_exact")
 OFFLINE_COLUMNS = (
     "flow_loss", "ce_loss", "token_accuracy", "number_token_accuracy", "direction_token_accuracy", "action_l2",
@@ -213,7 +217,44 @@ def _comparison(data: ReportData, links: _Links) -> list[Block]:
             "are on the held-out embodiments' shards."
         ),
         Table(headers, rows, id="comparison"),
+        *_pairs_table(data),
     ]
+
+
+def _pairs_table(data: ReportData) -> list[Block]:
+    pairs = paired_comparisons(data)
+    if not pairs:
+        return []
+    headers = ["embodiments", "policy A", "policy B", "A success", "B success", "only A", "only B", "raw p",
+               "Holm p", f"different at {ALPHA:g} (Holm)"]  # fmt: skip
+    rows = [[p["population"], p["a"], p["b"], f"{p['a_successes']}/{p['trials']}", f"{p['b_successes']}/{p['trials']}",
+             str(p["a_only"]), str(p["b_only"]), f"{p['p']:.3g}", f"{p['holm_p']:.3g}",
+             "yes" if p["holm_p"] < ALPHA else "no"] for p in pairs]  # fmt: skip
+    return [
+        Paragraph(
+            "Paired closed-loop comparisons: two-sided exact McNemar tests on the same seeded trials. The family, "
+            "fixed by the evaluate config before the run, is every pair of the policies run in closed loop (the "
+            "methods and the blind expert) within one population (seen embodiments; held-out embodiments pooled); "
+            f"Holm's step-down method corrects each family at a family-wise error rate of {ALPHA:g}. Only the Holm "
+            "p-value is read."
+        ),
+        Table(headers, rows, id="pairs"),
+    ]
+
+
+def seeds_sentence(analyses: dict[str, Any]) -> str:
+    """Which trial seeds every closed-loop table here was run on, and their role (evaluate.seed_ranges)."""
+    seeds = analyses.get("trial_seeds") or {}
+    if not seeds.get("trial_seeds"):
+        return "Trial seeds: not recorded."
+    first, last = seeds["trial_seeds"]
+    role = seeds.get("role", "unrecorded")
+    ranges = seeds.get("seed_ranges") or {}
+    what = {"test": "test seeds: nothing was chosen on them", "tuning": "tuning seeds: not a result"}.get(role, role)
+    text = f"Trial seeds {first}-{last} (trial i of every (embodiment, task) starts from seed first + i), {what}"
+    if ranges:
+        text += f" (tuning {ranges['tuning'][0]}-{ranges['tuning'][1]}, test {ranges['test'][0]}-{ranges['test'][1]})"
+    return text + f"; none is any of the {seeds.get('recorded_seeds_checked', 0)} recorded demonstrations' seeds."
 
 
 def _closed_loop(data: ReportData, figure: str | None) -> list[Block]:
@@ -221,6 +262,7 @@ def _closed_loop(data: ReportData, figure: str | None) -> list[Block]:
     results = closed_loop_results(data)
     if not any(results.values()):
         return blocks + [Paragraph("Not run (evaluate.closed_loop.enabled is false).")]
+    blocks.append(Paragraph(seeds_sentence(data.analyses)))
     keys = []
     for cl in results.values():
         for t in (cl or {}).get("tasks", []):
@@ -238,6 +280,56 @@ def _closed_loop(data: ReportData, figure: str | None) -> list[Block]:
     blocks.append(Table(headers, rows, id="closed-loop"))
     if figure:
         blocks.append(Figure(figure, "Success rate per (embodiment, task) and pooled, with 95% intervals"))
+    return blocks
+
+
+def _training_seeds(data: ReportData) -> list[Block]:
+    """Each method's training seeds in closed loop, their mean and spread, and the pairs compared over seeds and
+    trials (lap.eval.seeds), read only after Holm's correction."""
+    doc = data.analyses.get("seeds")
+    if not doc:
+        return []
+    blocks: list[Block] = [Heading("Training seeds")]
+    populations = [w for w in ("seen", "unseen") if doc.get(w)]
+    most = max((m["seeds"] for w in populations for m in doc[w]["methods"].values()), default=0)
+    if most <= 1:
+        return blocks + [Paragraph(
+            "One training seed per method (evaluate.seed_runs is empty): every comparison above counts the variance "
+            "of the trials only, not of the training seed; a different initialisation may rank the methods "
+            "differently. The seeds profile (`make run PROFILE=seeds`) trains more."
+        )]  # fmt: skip
+    headers = ["embodiments", "method", "seeds", "successes per seed", "mean rate", "sd over seeds", "range"]
+    rows = []
+    for which in populations:
+        trials = doc[which]["trials"]
+        for method, m in doc[which]["methods"].items():
+            per_seed = ", ".join(f"{r['successes']}/{trials} (seed {r['seed']})" for r in m["per_seed"])
+            rows.append([which, method, str(m["seeds"]), per_seed, f"{m['mean_rate']:.3f}", f"{m['sd_rate']:.3f}",
+                         f"{m['min_rate']:.3f}-{m['max_rate']:.3f}"])  # fmt: skip
+    blocks.append(Table(headers, rows, id="training-seeds"))
+    headers = ["embodiments", "A", "B", "seeds A/B", "A - B", f"{doc['confidence']:.0%} interval", "raw p", "Holm p",
+               f"different at {ALPHA:g} (Holm)"]  # fmt: skip
+    pairs = [(which, c) for which in populations for c in doc[which]["comparisons"]]
+    rows = [[which, c["a"], c["b"], f"{c['seeds'][0]}/{c['seeds'][1]}", f"{c['difference']:+.3f}",
+             f"[{c['low']:+.3f}, {c['high']:+.3f}]", f"{c['p_value']:.3g}", f"{c['p_holm']:.3g}",
+             "yes" if c["p_holm"] < ALPHA else "no"] for which, c in pairs]  # fmt: skip
+    read = [f"{c['a']} {'above' if c['difference'] > 0 else 'below'} {c['b']} ({which}, Holm p {c['p_holm']:.3g})"
+            for which, c in pairs if c["p_holm"] < ALPHA]  # fmt: skip
+    blocks += [
+        Paragraph(
+            "Each pair compared over both sources of variance: a two-level bootstrap that draws each method's "
+            f"training seeds, then the shared trials ({doc['resamples']} resamples, lap/eval/seeds.py, "
+            f"docs/evaluation.md); the family is {doc['family']}, corrected by Holm's method. "
+            + (
+                "Different after correction: " + "; ".join(read) + "."
+                if read
+                else "No pair is different after correction."
+            )
+            + " With three seeds the seed level is estimated from three models: a spread it did not draw is not "
+            "in the interval."
+        ),  # fmt: skip
+        Table(headers, rows, id="seed-comparisons"),
+    ]
     return blocks
 
 
@@ -287,14 +379,60 @@ def _offline(data: ReportData, figure: str | None) -> list[Block]:
             "losses and token accuracy of the training forward, action prediction error of sampled chunks "
             "(normalized, and in metres / radians), and the greedy language-action decoded against the true motion. "
             "mean_chunk and zero_chunk predict one chunk for every row (the training split's mean normalized chunk, "
-            "and the mid-range zero chunk): a model that looks at its inputs must do better."
+            "and the mid-range zero chunk), constant_text and frequent_text write one answer on every decoded row (the "
+            "no-motion text, and the training split's most frequent text): a model that looks at its inputs must do "
+            "better."
         ),
         Table(headers, pooled, id="offline"),
+        *_offline_intervals(data),
     ]
     if figure:
         blocks.append(Figure(figure, "Offline metrics, seen vs unseen embodiments"))
     blocks += [Heading("Per dataset and embodiment", 3), Table(headers, groups, id="offline-groups")]
     return blocks
+
+
+def _ci(iv: dict[str, Any] | None) -> str:
+    return "n/a (< 2 episodes)" if not iv else f"{iv['estimate']:.4g} [{iv['low']:.4g}, {iv['high']:.4g}]"
+
+
+def _offline_intervals(data: ReportData) -> list[Block]:
+    """Each offline mean the report reads with its interval over episodes, and each method's paired difference from
+    its yardsticks on the same rows."""
+    rows = []
+    named = [(r.method, r.evaluation.get("offline_intervals")) for r in data.methods]
+    named += [(n, d.get("offline_intervals")) for n, d in data.yardsticks.items() if d.get("offline_intervals")]
+    for name, ivs in named:
+        for which in ("seen", "unseen"):
+            for metric, iv in ((ivs or {}).get(which) or {}).items():
+                diffs = ((ivs or {}).get("differences", {}).get(which) or {}).get(metric) or {}
+                against = "; ".join(f"{n}: {_ci(d)}" for n, d in diffs.items()) or "-"
+                episodes = str(iv["episodes"]) if iv else "n/a"
+                rows.append([name, which, metric, _ci(iv), episodes, against])
+    if not rows:
+        return [Paragraph("No offline intervals were recorded (an evaluate run before they existed).")]
+    level = _interval_level(data)
+    return [
+        Heading("Offline intervals over episodes", 3),
+        Paragraph(
+            f"{level} percentile bootstrap intervals that resample validation episodes, not rows (the rows of one "
+            "episode are consecutive windows of one demonstration), with the seed and resample count of "
+            "evaluate.offline; a difference is the method's mean minus the yardstick's on the same rows, resampled "
+            "together (paired). A difference is read only when its interval excludes zero."
+        ),
+        Table(
+            ["method", "embodiments", "metric", "mean [interval]", "episodes", "difference from [interval]"],
+            rows,
+            id="offline-intervals",
+        ),  # fmt: skip
+    ]
+
+
+def _interval_level(data: ReportData) -> str:
+    for r in data.methods:
+        if conf := (r.evaluation.get("offline_intervals") or {}).get("confidence"):
+            return f"{conf:.0%}"
+    return f"{1 - ALPHA:.0%}"
 
 
 def _curve(title: str, rows: Sequence[dict[str, Any]], xname: str, figure: str | None, links: _Links) -> list[Block]:
@@ -401,55 +539,109 @@ def _reading(data: ReportData) -> list[Block]:
     return [Heading("What the numbers say"), Paragraph(" ".join(significance_sentences(data)))]
 
 
-def significance_sentences(data: ReportData, confidence: float = 0.95) -> list[str]:
-    """Which closed-loop differences are significant at `confidence` (two-sided exact McNemar on the paired trials),
-    and how each method's held-out offline error compares with the mean-chunk predictor's."""
+def paired_comparisons(data: ReportData) -> list[dict[str, Any]]:
+    """Every pair of closed-loop policies (the methods in order, then the blind expert) per population (seen; held-out
+    pooled): the two-sided exact McNemar p-value on the paired trials and its Holm adjustment within the population's
+    family (all its pairs; the family follows from the evaluate config, not from the results)."""
     from lap.eval.closed_loop import ClosedLoopResult
-    from lap.eval.paired import pair_trials
+    from lap.eval.paired import holm, pair_trials
 
     results = {k: ClosedLoopResult.from_dict(v) for k, v in closed_loop_results(data).items() if v}
-    out, level = [], f"{confidence:.0%}"
-    names = list(results)
+    names, out = list(results), []
     for which in ("seen", "unseen"):
-        significant, not_significant = [], []
+        family = []
         for i, a in enumerate(names):
             for b in names[i + 1 :]:
                 if results[a].tasks and getattr(results[a], which) and getattr(results[b], which):
                     paired = pair_trials(results[a], results[b], which)
-                    p = paired.two_sided_p_value()
-                    text = (f"{a} {paired.challenger_successes}/{paired.trials} vs {b} "
-                            f"{paired.champion_successes}/{paired.trials} (p = {p:.3g})")  # fmt: skip
-                    (significant if p < 1 - confidence else not_significant).append(text)
-        if significant or not_significant:
-            out.append(
-                f"Closed loop on the {which} embodiments (the same seeded trials for every policy, two-sided exact "
-                f"McNemar test): significant at {level}: {'; '.join(significant) or 'none'}. "
-                f"Not significant: {'; '.join(not_significant) or 'none'}."
-            )
-    full_doc = data.yardsticks.get("mean_chunk") or {}
-    mean = _unseen_mse(full_doc)
-    if mean is not None:
-        below, above = [], []
-        for r in data.methods:
-            horizon = r.evaluation.get("action_horizon")
-            name = yardstick_name("mean_chunk", horizon, full_doc.get("action_horizon"))
-            own = _unseen_mse(data.yardsticks.get(name) or {})
-            own = mean if own is None else own
-            mse = r.evaluation["offline"]["unseen"].get("action_mse")
-            shown = r.method if mse is None else f"{r.method} {mse:.3g}"
-            if mse is not None and name != "mean_chunk":
-                shown += f" (against {own:.3g} over its {horizon} steps)"
-            (below if mse is not None and mse < own else above).append(shown)
+                    family.append({"population": which, "a": a, "b": b, "trials": paired.trials,
+                                   "a_successes": paired.challenger_successes, "b_successes": paired.champion_successes,
+                                   "a_only": paired.challenger_only, "b_only": paired.champion_only,
+                                   "p": paired.two_sided_p_value()})  # fmt: skip
+        for pair, adjusted in zip(family, holm([p["p"] for p in family]), strict=True):
+            out.append(pair | {"holm_p": adjusted, "family_size": len(family)})
+    return out
+
+
+def significance_sentences(data: ReportData) -> list[str]:
+    """What the numbers support, read only from corrected or interval-checked results: the closed-loop pairs that
+    differ after Holm's correction of their population's family, and the offline differences from the yardsticks
+    whose intervals over episodes exclude zero."""
+    out = []
+    pairs = paired_comparisons(data)
+    for which in ("seen", "unseen"):
+        family = [p for p in pairs if p["population"] == which]
+        if not family:
+            continue
+        different = [_pair_text(p) for p in family if p["holm_p"] < ALPHA]
+        same = [_pair_text(p) for p in family if p["holm_p"] >= ALPHA]
         out.append(
-            f"Offline on the held-out embodiments, action_mse against the mean-chunk predictor's "
-            f"{mean:.3g}: below it {', '.join(below) or 'none'}; not below it "
-            f"{', '.join(above) or 'none'} (point estimates over the evaluated rows, not tested)."
+            f"Closed loop on the {which} embodiments (the same seeded trials for every policy, two-sided exact "
+            f"McNemar tests; family: all {len(family)} pairs of policies on these embodiments, Holm-corrected at a "
+            f"family-wise error rate of {ALPHA:g}): different after correction: {'; '.join(different) or 'none'}. "
+            f"Not shown different: {'; '.join(same) or 'none'}."
         )
+    out += _offline_sentences(data)
     return out or ["Nothing was evaluated in closed loop or offline."]
 
 
-def _unseen_mse(doc: dict[str, Any]) -> float | None:
-    return ((doc.get("offline") or {}).get("unseen") or {}).get("action_mse")
+def _pair_text(p: dict[str, Any]) -> str:
+    a, b, n = p["a"], p["b"], p["trials"]
+    return f"{a} {p['a_successes']}/{n} vs {b} {p['b_successes']}/{n} (Holm p = {p['holm_p']:.3g})"
+
+
+def _read_difference(name: str, value: float | None, iv: dict[str, Any] | None, lower_is_better: bool) -> str:
+    shown = name if value is None else f"{name} {value:.3g}"
+    if not iv:
+        return f"{shown} (not read: no interval)"
+    better = (iv["high"] < 0) if lower_is_better else (iv["low"] > 0)
+    worse = (iv["low"] > 0) if lower_is_better else (iv["high"] < 0)
+    verdict = "better" if better else "worse" if worse else "no difference shown"
+    return f"{shown} ({verdict}: difference {iv['estimate']:+.3g} [{iv['low']:+.3g}, {iv['high']:+.3g}])"
+
+
+def _offline_sentences(data: ReportData) -> list[str]:
+    """Per population, each method's action_mse against its mean chunk and its decode direction accuracy against
+    the constant answers, read through the paired intervals over episodes."""
+    return [line for which in ("seen", "unseen") for line in _offline_population(data, which)]
+
+
+def _offline_population(data: ReportData, which: str) -> list[str]:
+    level, out, where = _interval_level(data), [], {"seen": "seen", "unseen": "held-out"}[which]
+    full = (data.yardsticks.get("mean_chunk") or {}).get("action_horizon")
+    mse, decode = [], {n: [] for n in ("constant_text", "frequent_text")}
+    for r in data.methods:
+        diffs = ((r.evaluation.get("offline_intervals") or {}).get("differences") or {}).get(which) or {}
+        value = r.evaluation["offline"][which].get("action_mse")
+        if value is not None:
+            name = yardstick_name("mean_chunk", r.evaluation.get("action_horizon"), full)
+            label = r.method if name == "mean_chunk" else f"{r.method} (against {name})"
+            mse.append(_read_difference(label, value, (diffs.get("action_mse") or {}).get(name), True))
+        accuracy = r.evaluation["offline"][which].get("decode_direction_accuracy")
+        for base, found in decode.items():
+            if accuracy is not None:
+                iv = (diffs.get("decode_direction_accuracy") or {}).get(base)
+                found.append(_read_difference(r.method, accuracy, iv, False))
+    mean = _pooled(data.yardsticks.get("mean_chunk") or {}, which, "action_mse")
+    if mse and mean is not None:
+        out.append(
+            f"Offline on the {where} embodiments, action_mse against the mean-chunk predictor's {mean:.3g} (the "
+            f"paired difference and its {level} interval over episodes; read only where it excludes zero): "
+            f"{'; '.join(mse)}."
+        )
+    for base, found in decode.items():
+        score = _pooled(data.yardsticks.get(base) or {}, which, "decode_direction_accuracy")
+        if found and score is not None:
+            text = data.yardsticks[base].get("text") or base
+            out.append(
+                f"Decode direction accuracy on the {where} embodiments against the constant answer {text!r} "
+                f"({base}, {score:.3g} on the same rows; {level} paired intervals over episodes): {'; '.join(found)}."
+            )
+    return out
+
+
+def _pooled(doc: dict[str, Any], which: str, metric: str) -> float | None:
+    return ((doc.get("offline") or {}).get(which) or {}).get(metric)
 
 
 # -- the report -----------------------------------------------------------------------------------------
@@ -487,6 +679,7 @@ def build_blocks(data: ReportData, figures: dict[str, str | None], ui_url: str |
         *_reading(data),
         *_comparison(data, links),
         *_closed_loop(data, figures["success"]),
+        *_training_seeds(data),
         *_offline(data, figures["offline"]),
         *_learning(data, figures.get("learning")),
         *_curve("Data efficiency", a.get("data_efficiency", []), "demonstrations", figures["data_efficiency"], links),

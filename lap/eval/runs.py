@@ -34,6 +34,7 @@ class CheckpointRef:
     manifest: Path
     embodiment: str | None = None  # fine-tuning target
     num_episodes: int | None = None  # fine-tuning demonstrations
+    training_seed: int = 0  # a run of pretrain_seeds.runs (<method>-seed<N>): N
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -80,6 +81,7 @@ def read_manifest(path: str | Path, *, base_dir: str | Path = ".", earlier: bool
         "manifest": path,
         "embodiment": doc.get("embodiment"),
         "num_episodes": doc.get("num_episodes"),
+        "training_seed": int(doc.get("training_seed") or 0),
     }
     final = _resolve(str(_field(doc, path, "checkpoint")), base)
     if not final.is_dir():
@@ -103,12 +105,24 @@ def compared_checkpoints(pretrain_dir: str | Path, methods: tuple[str, ...], pre
     return out
 
 
+def seed_checkpoints(pretrain_dir: str | Path, runs: tuple[str, ...], preset: str) -> dict[str, CheckpointRef]:
+    """Run name -> the final checkpoint of each run of evaluate.seed_runs (<method>-seed<N>) at `preset`."""
+    out = {}
+    for run in runs:
+        path = Path(pretrain_dir) / f"{run}-{preset}.json"
+        if not path.is_file():
+            raise ValueError(f"{path}: missing: evaluate.seed_runs lists {run!r} but pretrain_seeds did not train it")
+        out[run] = read_manifest(path)[0]
+    return out
+
+
 def scaling_checkpoints(pretrain_dir: str | Path, presets: tuple[str, ...]) -> dict[str, list[CheckpointRef]]:
-    """Per method, its pre-trained checkpoints at the family's presets, when it has two of them or more."""
+    """Per method, its pre-trained checkpoints at the family's presets, when it has two of them or more (the
+    method's own runs: not its other training seeds)."""
     by_method: dict[str, list[CheckpointRef]] = {}
     for path in sorted(Path(pretrain_dir).glob("*.json")) if Path(pretrain_dir).is_dir() else []:
         ref = read_manifest(path)[0]
-        if ref.preset in presets:
+        if ref.preset in presets and not ref.training_seed:
             by_method.setdefault(ref.method, []).append(ref)
     return {m: refs for m, refs in by_method.items() if len({r.preset for r in refs}) >= 2}
 

@@ -260,7 +260,7 @@ class _Run:
 
     def resolved_evaluation(self) -> RetrainEvalConfig:
         """The retrain's evaluation with its closed loop resolved (evaluate's when unset), the gate re-checked."""
-        evaluation = self.cfg.evaluation.resolved(self.params.evaluate.closed_loop)
+        evaluation = self.cfg.evaluation.resolved(self.params.evaluate)
         RetrainConfig.model_validate(self.cfg.model_copy(update={"evaluation": evaluation}).model_dump())
         return evaluation
 

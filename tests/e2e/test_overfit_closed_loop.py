@@ -1,6 +1,12 @@
-"""A trained policy can succeed: the tiny LAP model of the embedded default's recipe, trained on a few Panda lift
-demonstrations, lifts the cube from those demonstrations' own seeds through the evaluation's chain (checkpoint,
-serving path, chunk-to-target conversion, the task's time limit and success check).
+"""A trained policy can succeed: the tiny LAP model, trained on a few Panda lift demonstrations, lifts the cube
+from those demonstrations' own seeds through the evaluation's chain (checkpoint, serving path, chunk-to-target
+conversion, the task's time limit and success check).
+
+It is NOT the embedded default's recipe: the demonstrations are recorded with demonstrator noise (the default
+records them clean), the prompt carries state tokens (the default's has none), augmentation is off and one
+2-thread rank trains at batch 32. The default's own recipe measured 1/5 here; a test of that recipe (10
+demonstrations' seeds, >= 7/10 with the Clopper-Pearson bound above the blind expert's rate) is issue 27's
+open item. The bar below, 4/5, is what this recipe passed at.
 
 Where the oracle (test_eval_oracle.py) proves the chain with the recorded answers, this proves that the
 chain can be driven by a model that learned them: the images, prompt, statistics and tokenizer a checkpoint

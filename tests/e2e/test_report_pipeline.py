@@ -37,6 +37,7 @@ def _params(root: Path, url: str) -> Path:
     doc = {
         "tracking": {"uri": url, "experiment_prefix": "e2e", "log_system_metrics": False},
         "pretrain": {**train, "out_dir": str(root / "pretrain")},
+        "pretrain_seeds": {"runs": ["lap-seed1"]},
         "finetune": {
             **train,
             "pretrained_dir": str(root / "pretrain"),
@@ -49,6 +50,7 @@ def _params(root: Path, url: str) -> Path:
             "finetune_dir": str(root / "finetune"),
             "out_dir": str(root / "evaluate"),
             "methods": list(METHODS),
+            "seed_runs": ["lap-seed1"],  # a second training seed of lap, on the same trials
             "num_threads": 1,
             "device": "cpu",
             "progress": False,
@@ -83,8 +85,10 @@ def test_evaluate_then_report_from_mlflow_alone(tmp_path, repo_root) -> None:
     shard_fixtures.build(sources, out)
     with mlflow_server.start_server(tmp_path / "mlflow", timeout_s=180) as server:
         params = _params(tmp_path, server.url)
-        for method in METHODS:
+        for method in (*METHODS, "lap-seed1"):
             _stage(repo_root, "pipelines.pretrain", "--params", str(params), "--method", method)
+        seed1 = json.loads((tmp_path / "pretrain" / "lap-seed1-tiny.json").read_text())
+        assert seed1["method"] == "lap" and seed1["training_seed"] == 1
         for n in (1, 2):
             _stage(repo_root, "pipelines.finetune", "--params", str(params), "--method", "lap", "--episodes", str(n),
                    "--embodiment", "ur5e")  # fmt: skip
@@ -113,6 +117,9 @@ def test_evaluate_then_report_from_mlflow_alone(tmp_path, repo_root) -> None:
         for which in ("seen", "unseen"):
             row = next(line for line in offline.splitlines() if line.startswith(f"| {method} | {which} |"))
             assert f"{children[method][f'offline/{which}/flow_loss']:.4g}" in row
+    seeds = md.split("## Training seeds")[1].split("## ")[0]
+    assert "(seed 0), " in seeds and "(seed 1)" in seeds and "Holm" in seeds  # lap's two seeds, the pairs corrected
+    assert "Trial seeds 100000-100001" in md and "test seeds" in md
     assert "## Data efficiency" in md and "Not run" not in md.split("## Data efficiency")[1].split("## ")[0]
     dom = browser.dump_dom(tmp_path / "report" / "report.html")
     table = re.search(r'<table id="comparison">(.*?)</table>', dom, re.S)

@@ -11,7 +11,14 @@ import torch
 
 from lap.config import LanguageActionConfig, OfflineEvalConfig
 from lap.data.collate import FAST_OFFSET
-from lap.eval.offline import Embeddings, evaluate_offline, read_split
+from lap.eval.offline import (
+    Embeddings,
+    evaluate_constant_chunk,
+    evaluate_constant_text,
+    evaluate_offline,
+    offline_intervals,
+    read_split,
+)
 from lap.language_action import FastTokens, NormStats
 from lap.model import load_tokenizer
 from lap.model.config import get_preset
@@ -99,6 +106,37 @@ def test_constant_predictor_scores_the_known_error(shards) -> None:
     expected = np.linalg.norm(true, axis=-1).mean()  # |0 - a| per step, averaged over steps and samples
     assert result.unseen["action_l2"] == pytest.approx(expected, rel=1e-5)
     assert result.unseen["action_mse"] == pytest.approx((true**2).mean(), rel=1e-5)
+
+
+def test_row_values_pair_with_the_yardsticks_and_give_intervals_over_episodes(shards) -> None:
+    """The per-row values behind the intervals are the pooled metrics' rows, the yardsticks are scored on the same
+    rows (decode: the same decoded rows), and a model that predicts the zero chunk differs from the zero-chunk
+    yardstick by nothing, on every resample of episodes."""
+    result = evaluate_offline(_bundle(shards, cls=ZeroModel), shards, CFG, LANG, progress=False)
+    zero_chunk = np.zeros_like(read_split(shards, "val", 1)[0][0].actions)
+    zero = evaluate_constant_chunk(zero_chunk, NormStats.load(shards / "stats" / "global.json"), shards, CFG)
+    still = evaluate_constant_text("open gripper", shards, CFG, LANG)
+    for which, pooled in (("seen", result.seen), ("unseen", result.unseen)):
+        rows, groups = result.row_values[which], [g for g in result.groups if g.seen == (which == "seen")]
+        assert rows.rows == zero.row_values[which].rows == still.row_values[which].rows
+        assert len(rows.rows) == len(rows.episodes) == sum(g.num_samples for g in groups)
+        assert rows.values["action_l2"].mean() == pytest.approx(pooled["action_l2"], rel=1e-9)
+        decoded = np.isfinite(rows.values["decode_direction_accuracy"])
+        assert decoded.sum() == sum(min(CFG.decode_samples, g.num_samples) for g in groups)
+        assert np.array_equal(decoded, np.isfinite(still.row_values[which].values["decode_direction_accuracy"]))
+    against = {"action_mse": {"zero_chunk": zero}, "decode_direction_accuracy": {"constant_text": still}}
+    iv = offline_intervals(result, against, resamples=200, seed=0, confidence=0.9)
+    assert (iv["confidence"], iv["resamples"], iv["unit"]) == (0.9, 200, "episode")
+    mse = iv["unseen"]["action_mse"]
+    assert mse["estimate"] == pytest.approx(result.unseen["action_mse"], rel=1e-9)
+    assert mse["episodes"] == len(set(result.row_values["unseen"].episodes)) >= 2 and mse["low"] <= mse["high"]
+    same = iv["differences"]["unseen"]["action_mse"]["zero_chunk"]
+    assert max(abs(same[k]) for k in ("estimate", "low", "high")) < 1e-6
+    assert set(iv["differences"]["unseen"]["decode_direction_accuracy"]) == {"constant_text"}
+    with pytest.raises(ValueError, match="zero_chunk was scored on other rows than the method"):
+        fewer = evaluate_constant_chunk(zero_chunk, NormStats.load(shards / "stats" / "global.json"), shards,
+                                        CFG.model_copy(update={"max_samples_per_split": 20}))  # fmt: skip
+        offline_intervals(result, {"action_mse": {"zero_chunk": fewer}}, resamples=200, seed=0, confidence=0.9)
 
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05_fast"])

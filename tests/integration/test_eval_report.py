@@ -21,7 +21,7 @@ from lap.eval import analyses as an
 from lap.eval import browser
 from lap.eval.closed_loop import ClosedLoopResult, TaskSuccess, pooled_estimate
 from lap.eval.intervals import clopper_pearson, estimate_success, randomization
-from lap.eval.offline import GroupResult, OfflineResult
+from lap.eval.offline import GroupResult, OfflineResult, RowValues, offline_intervals
 from lap.eval.report import ANALYSES_FILE, EVALUATION_FILE, METHOD_ROLE
 from lap.eval.runs import CheckpointRef, evaluation_record
 from lap.eval.tracking import EvalRuns
@@ -56,8 +56,17 @@ def _offline(rng: np.random.Generator) -> OfflineResult:
         GroupResult(split="val", dataset="sim", embodiment="panda", seen=True, num_samples=12, metrics=metrics()),
         GroupResult(split="eval/ur5e", dataset="sim", embodiment="ur5e", seen=False, num_samples=9, metrics=metrics()),
     )
+    rows = {}  # per-row values behind the intervals: 3 episodes per split, the same rows for every method
+    for which, g in zip(("seen", "unseen"), groups, strict=True):
+        values = {"action_mse": rng.uniform(0.1, 0.3, g.num_samples), "action_l2": rng.uniform(0.1, 0.3, g.num_samples)}
+        rows[which] = RowValues(
+            rows=tuple(f"{g.split}/{i}" for i in range(g.num_samples)),
+            episodes=tuple(f"ep{i % 3}" for i in range(g.num_samples)),
+            values={"decode_direction_accuracy": np.full(g.num_samples, np.nan), **values},
+        )
+        g.metrics.update({k: float(v.mean()) for k, v in values.items()})
     return OfflineResult(groups=groups, seen=groups[0].metrics, unseen=groups[1].metrics, skipped_vqa_rows={},
-                         embeddings=None)  # fmt: skip
+                         embeddings=None, row_values=rows)  # fmt: skip
 
 
 def _closed(method: str) -> ClosedLoopResult:
@@ -92,6 +101,7 @@ def _log_evaluation(tracking: TrackingConfig, root: Path) -> str:
     rng = np.random.default_rng(0)
     runs = EvalRuns(tracking, "report-test", "sim")
     runs.start("tiny")
+    mean_chunk = _offline(rng)
     for method in METHODS:
         ref = CheckpointRef(method=method, preset="tiny", path=root, step=10, run_id=_training_run(tracking, method),
                             experiment_id=None, manifest=root / f"{method}.json")  # fmt: skip
@@ -102,8 +112,11 @@ def _log_evaluation(tracking: TrackingConfig, root: Path) -> str:
             tsne = an.tsne_analysis(vectors, labels, labels == "panda", TsneConfig(perplexity=5.0, max_iter=250))
         weights = {"weights": "ema", "step": 10, "num_steps": 10,
                    "ema": {"decay": 0.5, "start_step": 2, "schedule": "constant"}}  # fmt: skip
-        record = evaluation_record(ref, num_parameters=1000, offline=_offline(rng), closed_loop=_closed(method),
+        offline = _offline(rng)
+        record = evaluation_record(ref, num_parameters=1000, offline=offline, closed_loop=_closed(method),
                                    tsne=tsne, weights=weights)  # fmt: skip
+        against = {m: {"mean_chunk": mean_chunk} for m in ("action_l2", "action_mse")}
+        record["offline_intervals"] = offline_intervals(offline, against, resamples=200, seed=0, confidence=0.95)
         path = root / method / EVALUATION_FILE
         path.parent.mkdir(parents=True)
         path.write_text(json.dumps(record))
@@ -116,9 +129,13 @@ def _log_evaluation(tracking: TrackingConfig, root: Path) -> str:
                for p, s, v in (("scale-s", 10**5, 2.0), ("scale-m", 10**6, 1.5))]  # fmt: skip
     yardsticks = {
         "blind_expert": {"closed_loop": _closed("blind_expert").to_dict()},
-        "mean_chunk": {"offline": _offline(rng).to_dict()},
+        "mean_chunk": {"offline": mean_chunk.to_dict(), "action_horizon": 16},
         "zero_chunk": {"offline": _offline(rng).to_dict()},
-    }
+        "constant_text": {"offline": {"seen": {"decode_direction_accuracy": 0.7}, "groups": [],
+                                      "unseen": {"decode_direction_accuracy": 0.71}}, "text": "open gripper"},
+        "frequent_text": {"offline": {"seen": {"decode_direction_accuracy": 0.8}, "groups": [],
+                                      "unseen": {"decode_direction_accuracy": 0.75}}, "text": "move up 1 cm"},
+    }  # fmt: skip
     analyses = {"methods": list(METHODS), "yardsticks": yardsticks, "data_efficiency": an.curve_rows(curve),
                 "compute_efficiency": an.curve_rows(curve), "scaling": an.scaling_rows(scaling),
                 "stage_seconds": {"sim": 120.0, "pretrain@lap-tiny": 300.0, "evaluate": 200.0},
@@ -165,8 +182,16 @@ def test_report_reads_the_numbers_learning_curves_and_stage_times(reported) -> N
     _, _, paths = reported
     md = Path(paths["markdown"]).read_text()
     reading = md.split("## What the numbers say")[1].split("## ")[0]
-    # 4/5 vs 2/5 on the same seeds: 2 discordant trials, two-sided exact p = 0.5: not significant.
-    assert "Not significant: " in reading and "lap 4/5 vs pi0 2/5 (p = 0.5)" in reading
+    # 4/5 vs 2/5 on the same seeds: 2 discordant trials, two-sided exact p = 0.5; Holm over the 6 seen pairs of the
+    # 4 policies (the smallest p, 0.25 of lap vs blind_expert, x 6 > 1): every adjusted p is 1.
+    assert "family: all 6 pairs of policies on these embodiments, Holm-corrected" in reading
+    assert "Not shown different: " in reading and "lap 4/5 vs pi0 2/5 (Holm p = 1)" in reading
+    assert "| seen | lap | pi0 | 4/5 | 2/5 | 2 | 0 | 0.5 | 1 | no |" in md  # raw and Holm p side by side
+    assert "action_mse against the mean-chunk predictor's" in reading and "interval over episodes" in reading
+    intervals = md.split("### Offline intervals over episodes")[1].split("## ")[0]
+    assert "| lap | unseen | action_mse |" in intervals and "mean_chunk: " in intervals
+    offline = md.split("## Offline metrics")[1].split("### ")[0]
+    assert "| constant_text | unseen |" in offline and "| frequent_text | seen |" in offline
     learning = md.split("## Learning curves")[1].split("## ")[0]
     assert "| lap | 300 | 0.5 | 0.2 | 0.8 |" in learning
     assert Path(paths["figure_learning"]).is_file()
@@ -198,7 +223,7 @@ def test_html_renders_in_headless_chromium(reported, chromium, tmp_path) -> None
     assert table, "the comparison table is missing from the rendered page"
     rows = re.findall(r"<tr>(.*?)</tr>", table.group(1), re.S)
     names = [re.search(r"<td>(.*?)</td>", r).group(1) for r in rows[1:]]
-    assert names == [*METHODS, "blind_expert", "mean_chunk", "zero_chunk"]  # the methods, then the yardsticks
+    assert names == [*METHODS, "blind_expert", "mean_chunk", "zero_chunk", "constant_text", "frequent_text"]
     images = re.findall(r'<img src="([^"]+)"', dom)
     assert len(images) == 7  # success, offline, learning curves, data and compute efficiency, scaling, t-SNE
     for src in images:

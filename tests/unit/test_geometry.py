@@ -197,7 +197,9 @@ def test_axis_angle_and_6d_round_trip(R):
 @given(R=rotations, order=st.sampled_from(ALL_ORDERS))
 def test_euler_round_trip(R, order):
     angles = geo.matrix_to_euler(R, order)
-    np.testing.assert_allclose(geo.euler_to_matrix(angles, order), R, atol=1e-9)
+    # Within ~1e-8 rad of gimbal lock the middle angle comes from asin/acos of a value near +-1, whose precision
+    # is sqrt(machine epsilon) ~ 1.5e-8: the matrix is then rebuilt to ~1e-9, not 1e-12 (hypothesis found one).
+    np.testing.assert_allclose(geo.euler_to_matrix(angles, order), R, atol=2e-8)
     np.testing.assert_allclose(geo.matrix_to_euler(geo.euler_to_matrix(angles, order), order), angles, atol=1e-9)
 
 

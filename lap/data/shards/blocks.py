@@ -8,13 +8,16 @@ a cluster. Blocks are listed in a fixed order, and so are the episodes inside a 
 
 Split of an episode: `eval/<embodiment>` when its embodiment is held out (meta/lap.json `held_out`,
 or `data.held_out_embodiments`), else `val` when a hash of (split_seed, source, episode id) falls
-below `val_fraction`, else `train`. Pieces of one recording (keep ranges) share its split.
+below `val_fraction` or, in a LeRobot dataset, is among the dataset's `val_episodes` smallest (so that every
+dataset, one arm of the simulator, has that many whole validation episodes), else `train`. Pieces of one
+recording (keep ranges) share its split.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import glob
 import hashlib
 import json
@@ -33,6 +36,7 @@ from lap.data.readers.sources import (
     SkipCounter,
     SkipPolicy,
     detect_format,
+    lerobot_episode_key,
     lerobot_raw,
     lerobot_roots,
     load_keep_ranges,
@@ -130,7 +134,8 @@ def skip_policy(cfg: DataConfig, source: SourceConfig, convention: str = "exact"
 
 
 def _count_unreadable(counter: SkipCounter, episode: str, num_steps: int, exc: DatasetError) -> None:
-    """An episode whose files do not decode, skipped under `skip_invalid` (its steps as the metadata states)."""
+    """An episode whose files do not decode, skipped under `skip_invalid` (its steps as its data file holds them,
+    not a metadata `length` nothing backs)."""
     counter.seen(num_steps)
     counter.skip("unreadable", episode, num_steps)
     logger.warning("skipped (skip_invalid): %s", exc)
@@ -152,7 +157,7 @@ def read_block(block: Block, policy: SkipPolicy, counter: SkipCounter, *, with_i
             except DatasetError as exc:
                 if not policy.skip_invalid:
                     raise
-                _count_unreadable(counter, f"{block.path}:{index}", dataset.episode_meta(index)["length"], exc)
+                _count_unreadable(counter, f"{block.path}:{index}", dataset.rows_present(index), exc)
                 continue
             yield from standardize_counted(entry, raw, policy, counter, with_images=with_images)
         return
@@ -182,12 +187,25 @@ def is_held_out(episode: Episode, cfg: DataConfig) -> bool:
     return flag or episode.embodiment in cfg.held_out_embodiments
 
 
-def episode_split(source: str, episode: Episode, cfg: DataConfig) -> str:
-    """ "train", "val" or "eval/<embodiment>" (module docstring)."""
+def episode_split(source: str, episode: Episode, cfg: DataConfig, block: Block | None = None) -> str:
+    """ "train", "val" or "eval/<embodiment>" (module docstring); `block` (the episode's) for val_episodes."""
     if is_held_out(episode, cfg):
         return f"eval/{episode.embodiment}"
-    u = stable_unit("split", cfg.split_seed, source, recording_id(episode.episode_id))
-    return "val" if u < cfg.val_fraction else "train"
+    recording = recording_id(episode.episode_id)
+    if stable_unit("split", cfg.split_seed, source, recording) < cfg.val_fraction:
+        return "val"
+    if not cfg.val_episodes or block is None or block.format != "lerobot":
+        return "train"
+    chosen = _val_recordings(block.path, block.split, source, cfg.split_seed, cfg.val_episodes)
+    return "val" if recording in chosen else "train"
+
+
+@functools.lru_cache(maxsize=256)
+def _val_recordings(root: str, split: str, source: str, split_seed: int, count: int) -> frozenset[str]:
+    """The `count` recordings of a LeRobot dataset with the smallest split hash (its episode keys, as
+    lap.data.readers.sources.lerobot_episode_key writes them)."""
+    keys = [lerobot_episode_key(Path(root).name, i) for i in LeRobotDataset(root).split_range(split)]
+    return frozenset(sorted(keys, key=lambda key: stable_unit("split", split_seed, source, key))[:count])
 
 
 def merge_skip_counts(parts: Iterable[dict[str, Any]]) -> dict[str, Any]:

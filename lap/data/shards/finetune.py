@@ -112,7 +112,12 @@ def make_finetune_shards(
     episodes = sorted(set(row_episodes))
     if num_episodes >= len(episodes):
         where = f"{shards_dir} {'+'.join(pool)}" + (f" ({embodiment})" if embodiment else "")
-        raise ValueError(f"{where}: {len(episodes)} episodes; fine-tuning on {num_episodes} leaves none to validate on")
+        raise ValueError(
+            f"{where}: {len(episodes)} episodes; fine-tuning on {num_episodes} leaves none to validate on: set "
+            f"finetune.num_episodes to at most {len(episodes) - 1}, e.g. [{max(len(episodes) - 1, 1)}] in params.yaml "
+            f"(or -S 'finetune.num_episodes=[{max(len(episodes) - 1, 1)}]'; the stage is then "
+            f"finetune@<method>-{max(len(episodes) - 1, 1)})"
+        )
     chosen = set(choose_episodes(episodes, num_episodes, seed))
     in_train = np.array([e in chosen for e in row_episodes], dtype=bool)
     tmp = out_dir.with_name(f".{out_dir.name}.partial")
@@ -183,7 +188,9 @@ def build_mixture(params: BuildSections, mixture: str, out_dir: str | Path, *, b
     if mixture not in params.data.mixtures:
         raise ValueError(f"finetune.mixture {mixture!r} is not one of data.mixtures: {sorted(params.data.mixtures)}")
     out_dir = Path(out_dir)
-    data = DataConfig.model_validate({**_rebased(params, base), "mixture": mixture, "val_fraction": 0.0})
+    data = DataConfig.model_validate(
+        {**_rebased(params, base), "mixture": mixture, "val_fraction": 0.0, "val_episodes": 0}
+    )
     stats = params.stats.model_copy(update={"out_dir": str(out_dir / "stats")})
     shards = params.shards.model_copy(
         update={"out_dir": str(out_dir / "shards"), "stats_dir": str(out_dir / "stats"), "work_dir": None}

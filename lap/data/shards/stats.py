@@ -86,7 +86,7 @@ def block_stats(task: _Task) -> dict[str, Any]:
     held: dict[str, _Sketch] = collections.defaultdict(lambda: _Sketch(task.num_bins))
     episodes = []
     for ep in read_block(block, skip_policy(data, source, task.convention), counter, with_images=False):
-        split = episode_split(block.source, ep, data)
+        split = episode_split(block.source, ep, data, block)
         sketch = held[ep.embodiment] if split.startswith("eval/") else train
         sketch.state.update(episode_state(ep))
         sketch.actions.update(episode_chunks(ep, data.action_horizon, task.convention).reshape(-1, ACTION_DIM))
