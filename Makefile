@@ -40,7 +40,7 @@ run: install
 	        outputs/report/report.md outputs/report/figures outputs/report/manifest.json; do \
 	        if [ -e $$f ]; then cp -r --parents $$f results/$(PROFILE)/; fi; done && \
 	    echo "metric files: $(CURDIR)/results/$(PROFILE)/ (the profile's dvc.lock, params.yaml, metrics and report; commit them)")
-	@awk -F'|' '/^## Comparison of methods/{f=1;next} /^## /{f=0} f && /^\|/{print "|"$$2"|"$$4"|"$$5"|"$$7"|"$$8"|"$$13"|"}' \
+	@awk -F'|' '/^## Comparison of methods/{f=1;next} /^## /{f=0} f && /^\|/{t=1; print "|"$$2"|"$$4"|"$$5"|"$$7"|"$$8"|"$$13"|"; next} f && t{f=0}' \
 	    outputs/report/report.md
 	@echo "report:  $(CURDIR)/outputs/report/report.html (and report.md)"
 	@echo "MLflow:  sqlite:///$(CURDIR)/mlflow/mlflow.db; browse it with 'make mlflow' (http://127.0.0.1:5000)"

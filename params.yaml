@@ -12,7 +12,7 @@ language_action:
   idle_rotation_deg: 10.0
   state_bins: 256
   prompt_state: false           # no state tokens in the prompt (reference: with): the policy must look for the cube
-  default_alignment: flip_x     # rather than follow its own arm (docs/results.md: 13/20 without, 2/20 with)
+  default_alignment: flip_x     # rather than follow its own arm (docs/experiments.md: 13/20 without, 2/20 with)
 
 tracking:
   enabled: true
@@ -45,13 +45,13 @@ model:
   variant: lap                  # lap | pi05_fast | pi0 | vla0 | lap_cotrain
   language_loss_weight: 0.8     # loss = flow + lambda * CE (paper: 0.8 pre-training, 0.4 fine-tuning)
   knowledge_insulation: false   # CPU default, every variant: a VLM from random weights has nothing to insulate (the paper:
-                                # "not required by LAP"; lap 15/30 off vs 1/30 on, docs/results.md); null: the variant's
+                                # "not required by LAP"; lap 15/30 off vs 1/30 on, docs/experiments.md); null: the variant's
                                 # default (on for lap, pi05_fast, lap_cotrain), as the paper; full-oxe and scaling set null
   attention: sdpa               # sdpa (any device) | flex (FlexAttention block masks, GPU)
   compute_dtype: float32        # bfloat16: autocast matmuls (norms and losses stay float32)
   compile: false                # torch.compile each joint layer (GPU)
   vision:                       # the tiny preset's tower on 8-px patches, the 8x8 grid pooled to 4x4 tokens per view:
-    patch_size: 8               # finer patches localize the cube (docs/results.md), pooling keeps the sequence as
+    patch_size: 8               # finer patches localize the cube (docs/experiments.md), pooling keeps the sequence as
     pool: 2                     # short as the preset's 16-px patches (16 tokens per view, nearly the same step time)
 
 fetch:
@@ -137,7 +137,7 @@ shards:
   stats_dir: outputs/stats      # the stats stage's out_dir
   image_size: 64                # resize-with-pad size: 64 for the CPU presets, 224 for PaliGemma
   jpeg_quality: 95
-  ee_frame_prob: 0.5            # end-effector frame share (reference: 0.5; docs/results.md measures 0) ...
+  ee_frame_prob: 0.5            # end-effector frame share (reference: 0.5; docs/experiments.md measures 0) ...
   ee_frame_needs_wrist: true    # ... among episodes with a wrist camera (reference); false: all (paper)
   use_paraphrases: true
   vqa_fraction: 0.0             # motion-prediction VQA share of the rows; 0.3 for lap_cotrain (reference pred_prob)
@@ -164,7 +164,7 @@ loader:
   shuffle: true
   vqa: false                    # read the VQA rows (lap_cotrain)
   truncation: count             # count | error, for sequences longer than model.max_token_len
-  augment: true                 # training split only, never VQA samples (docs/results.md measures it off)
+  augment: true                 # training split only, never VQA samples (docs/experiments.md measures it off)
   crop_scale: 0.95              # reference: random crop 95% then resize
   rotation_deg: 5.0
   brightness: 0.2
@@ -220,7 +220,7 @@ sim:
   demo_noise:                   # DART: the expert's targets sent with a smooth random offset (training arms only);
     translation_m: 0.0          # off in the default: at 1 cm / 3 degrees lap's language-actions pointed the right
     rotation_deg: 0.0           # way 0.78 / 0.69 of the time (seen / held out), recorded clean 0.92 / 0.83, with
-    correlation_s: 0.5          # the same closed loop (docs/results.md, "Demonstrator noise")
+    correlation_s: 0.5          # the same closed loop (docs/experiments.md, "Demonstrator noise")
   image_size: 64                # the CPU presets train at 64x64
   fps: 10                       # control = recording rate (divides the 500 Hz physics)
   seed: 0
@@ -230,7 +230,7 @@ sim:
   progress: true
   closed_loop:
     num_trials: 20              # seeded trials per (embodiment, task)
-    actions_per_query: 4        # of each 16-step chunk (reference DROID client: 8; docs/results.md: 4 doubles lap's success)
+    actions_per_query: 4        # of each 16-step chunk (reference DROID client: 8; docs/experiments.md: 4 doubles lap's success)
     time_limit_s: null          # null: the task's own (lift 10 s, stack and pick_place 16 s)
     seed: 1000                  # trial i starts from seed + i, the same for every policy
     num_videos: 2               # mp4s per (embodiment, task) when a video directory is given
@@ -268,7 +268,7 @@ evaluate:
     trials_per_task: 10
     trials:
       num_trials: 20            # per held-out (arm, task), as the paper
-      actions_per_query: 4        # = sim.closed_loop (docs/results.md measures 2, 4 and 8)
+      actions_per_query: 4        # = sim.closed_loop (docs/experiments.md measures 2, 4 and 8)
       time_limit_s: null        # null: the task's own (lift 10 s, stack 16 s)
       seed: 100000              # trial i starts from seed + i for every method: test seeds (seed_ranges), checked
                                 # against the demonstrations' seeds
@@ -306,7 +306,7 @@ report:
   title: "LAP: evaluation report"
   ui_url: null                  # null: http(s) tracking URI, else http://<tracking.server_host>:<server_port>
 
-# Training. CPU defaults, sized for ~5 minutes per method on 2 cores (docs/results.md measures the levers);
+# Training. CPU defaults, sized for ~5 minutes per method on 2 cores (docs/experiments.md measures the levers);
 # the paper's values (the full-oxe profile for a GPU cluster) are in docs/training.md. Each key is documented
 # in lap/config.py.
 pretrain:
