@@ -213,6 +213,7 @@ stages:
       - lap/sim/config.py
       - lap/sim/embodiments.py
       - lap/sim/tasks.py
+      - lap/tasks.py
       - lap/tracking.py
       - lap/train
       - lap/types.py
@@ -257,6 +258,7 @@ stages:
       - lap/sim/config.py
       - lap/sim/embodiments.py
       - lap/sim/tasks.py
+      - lap/tasks.py
       - lap/tracking.py
       - lap/train
       - lap/types.py
@@ -303,6 +305,7 @@ stages:
       - lap/sim/config.py
       - lap/sim/embodiments.py
       - lap/sim/tasks.py
+      - lap/tasks.py
       - lap/tracking.py
       - lap/train
       - lap/types.py

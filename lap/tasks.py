@@ -4,12 +4,49 @@ cluster at $RAY_ADDRESS), or in this process; one Ray instance kept up across a 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
+
+log = logging.getLogger(__name__)
+
+START_ATTEMPTS = 3
+"""Tries of a local Ray start-up: Ray waits 30 s for its raylet to register (a constant of ray/_private/node.py),
+which a loaded machine can miss; each retry waits that long again."""
+LOCAL_HINT = (
+    "run the stage in this process instead: set `executor: local` in its params.yaml section "
+    "(`dvc repro` / `dvc exp run -S <section>.executor=local`; `lap stats|shards build|train ... --executor local`), "
+    "or start a head once (`lap ray start`) and export RAY_ADDRESS"
+)
+
+
+def start_ray(**init_kwargs: Any) -> None:
+    """ray.init: join $RAY_ADDRESS, else start a local instance with `init_kwargs`, retrying a start-up that
+    fails (on a loaded machine Ray's raylet can miss its 30 s registration window) up to START_ATTEMPTS times.
+    The last failure is raised with how to run the stage without Ray."""
+    import ray
+
+    if os.environ.get("RAY_ADDRESS"):
+        init_kwargs = {k: v for k, v in init_kwargs.items() if k in ("log_to_driver", "logging_level")}
+    for attempt in range(1, START_ATTEMPTS + 1):
+        try:
+            ray.init(**init_kwargs)
+            return
+        except Exception as exc:  # Ray raises a bare Exception for the raylet timeout
+            with contextlib.suppress(Exception):
+                ray.shutdown()  # the half-started processes of this try
+            if attempt == START_ATTEMPTS:
+                where = os.environ.get("RAY_ADDRESS") or "a local instance"
+                raise RuntimeError(
+                    f"Ray did not start ({where}) after {START_ATTEMPTS} tries; the last: {exc}. To {LOCAL_HINT}"
+                ) from exc
+            log.warning("Ray start-up failed (try %d of %d): %s; trying again", attempt, START_ATTEMPTS, exc)
+            time.sleep(2.0 * attempt)
 
 
 def run_tasks(
@@ -58,10 +95,7 @@ def task_runtime(executor: str, num_cpus: int | None = None) -> Iterator[None]:
 
     started = not ray.is_initialized()
     if started:
-        if os.environ.get("RAY_ADDRESS"):
-            ray.init(log_to_driver=True)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+        start_ray(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
     try:
         yield
     finally:

@@ -131,17 +131,50 @@ def _dvc_out_tags(lock_path: Path) -> dict[str, str]:
     return tags
 
 
+_MAX_TAG_CHARS = 4000
+
+
+def _porcelain_paths(status: str) -> list[str]:
+    """The paths of `git status --porcelain` lines "XY path" (the new name of a rename; _git strips the first
+    line's leading space)."""
+    return [line[2:].lstrip().split(" -> ")[-1].strip('"') for line in status.splitlines() if len(line) > 2]
+
+
+def _pipeline_records(lock_path: Path) -> set[str]:
+    """What a run of the pipeline itself rewrites in a clean checkout: dvc.lock and the outputs it lists (the
+    git-tracked metrics files). A change there is the run's own record, not an edit to the code it ran."""
+    if not lock_path.is_file():
+        return set()
+    try:
+        lock = yaml.safe_load(lock_path.read_text()) or {}
+    except yaml.YAMLError:
+        return {lock_path.name}  # _dvc_out_tags names the file's error
+    stages = lock.get("stages") if isinstance(lock, dict) else None
+    outs = {
+        str(out["path"])
+        for stage in (stages.values() if isinstance(stages, dict) else ())
+        for out in ((stage or {}).get("outs") or [])
+        if isinstance(out, dict) and "path" in out
+    }
+    return outs | {lock_path.name}
+
+
 def lineage_tags(repo_dir: Path) -> dict[str, str]:
-    """git_sha / git_dirty (or $LAP_GIT_SHA), dvc_lock_md5, `dvc.out.<path>` md5s, dvc_exp; each when present."""
+    """git_sha / git_dirty (or $LAP_GIT_SHA), dvc_lock_md5, `dvc.out.<path>` md5s, dvc_exp; each when present.
+    git_dirty counts edits to tracked files other than the pipeline's own records (dvc.lock and its outputs, which
+    a run rewrites as it goes); git_dirty_paths names them."""
     tags: dict[str, str] = {}
+    lock_path = repo_dir / "dvc.lock"
     if sha := _git(repo_dir, "rev-parse", "HEAD"):
         tags["git_sha"] = sha
-        dirty = _git(repo_dir, "status", "--porcelain", "--untracked-files=no")
-        if dirty is not None:
-            tags["git_dirty"] = "true" if dirty else "false"
+        changed = _git(repo_dir, "status", "--porcelain", "--untracked-files=no")
+        if changed is not None:
+            edited = sorted(set(_porcelain_paths(changed)) - _pipeline_records(lock_path))
+            tags["git_dirty"] = "true" if edited else "false"
+            if edited:
+                tags["git_dirty_paths"] = " ".join(edited)[:_MAX_TAG_CHARS]
     elif sha := os.environ.get("LAP_GIT_SHA"):  # a `ray job submit` working_dir copy has no .git
         tags["git_sha"] = sha
-    lock_path = repo_dir / "dvc.lock"
     if lock_path.is_file():
         tags["dvc_lock_md5"] = hashlib.md5(lock_path.read_bytes()).hexdigest()
         tags |= _dvc_out_tags(lock_path)

@@ -629,13 +629,17 @@ def _offline_population(data: ReportData, which: str) -> list[str]:
             f"paired difference and its {level} interval over episodes; read only where it excludes zero): "
             f"{'; '.join(mse)}."
         )
+    texts = {base: (data.yardsticks.get(base) or {}).get("text") or base for base in decode}
     for base, found in decode.items():
         score = _pooled(data.yardsticks.get(base) or {}, which, "decode_direction_accuracy")
-        if found and score is not None:
-            text = data.yardsticks[base].get("text") or base
+        same = base == "frequent_text" and texts[base] == texts["constant_text"]
+        if found and score is not None and not same:  # one answer is one yardstick, however it was chosen
+            also = " = frequent_text, the train split's most frequent answer" if (
+                base == "constant_text" and texts[base] == texts["frequent_text"]) else ""  # fmt: skip
             out.append(
-                f"Decode direction accuracy on the {where} embodiments against the constant answer {text!r} "
-                f"({base}, {score:.3g} on the same rows; {level} paired intervals over episodes): {'; '.join(found)}."
+                f"Decode direction accuracy on the {where} embodiments against the constant answer {texts[base]!r} "
+                f"({base}{also}, {score:.3g} on the same rows; {level} paired intervals over episodes): "
+                f"{'; '.join(found)}."
             )
     return out
 

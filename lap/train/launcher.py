@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from lap.logs import setup_logging
+from lap.tasks import start_ray
 from lap.train import loop, parallel
 from lap.train.checkpoint import TRAINER_STATE, TrainerState, policy_files
 from lap.train.job import TrainJob
@@ -94,11 +95,12 @@ def make_trainer(job: TrainJob, *, callbacks: Sequence[Any] = ()) -> Any:
 
 
 def ensure_ray() -> None:
-    """Connect to $RAY_ADDRESS (set inside `ray job submit`), else start a local instance."""
+    """Connect to $RAY_ADDRESS (set inside `ray job submit`), else start a local instance (retried when a loaded
+    machine times out its start-up; lap.tasks.start_ray)."""
     import ray
 
     if not ray.is_initialized():
-        ray.init(logging_level=logging.WARNING)
+        start_ray(logging_level=logging.WARNING)
 
 
 def fit_ray(job: TrainJob, *, callbacks: Sequence[Any] = ()) -> Outcome:

@@ -85,3 +85,14 @@ def test_the_reading_names_only_corrected_and_interval_checked_differences():
     assert "z 0.9 (worse: difference +0.2 [+0.1, +0.3])" in mse
     assert "'open gripper' (constant_text, 0.71 on the same rows" in constant and "x 0.87 (better" in constant
     assert "'move up 1 cm' (frequent_text, 0.85" in frequent and "x 0.87 (no difference shown" in frequent
+
+
+def test_one_answer_chosen_both_ways_is_read_once():
+    """When the train split's most frequent answer is the no-motion answer, the two yardsticks are one: the
+    reading names it once, as both."""
+    data = _data()
+    data.analyses["yardsticks"]["frequent_text"] = data.analyses["yardsticks"]["constant_text"]
+    sentences = significance_sentences(data)
+    decode = [s for s in sentences if s.startswith("Decode direction accuracy")]
+    assert len(decode) == 1
+    assert "'open gripper' (constant_text = frequent_text, the train split's most frequent answer, 0.71" in decode[0]

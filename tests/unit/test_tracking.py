@@ -144,6 +144,19 @@ def test_lineage_tags_from_git_and_dvc_lock(cfg: TrackingConfig, tmp_path: Path,
     assert tags["method"] == "lap" and tags["stage"] == "pretrain"
     assert [a.path for a in client.list_artifacts(run_id, "lineage")] == ["lineage/dvc.lock"]
 
+    # The pipeline's own records (dvc.lock, its outputs) are not edits; a tracked source file is.
+    (tmp_path / "outputs" / "pretrain").mkdir(parents=True)
+    (tmp_path / "outputs/pretrain/lap-tiny.json").write_text("{}")
+    (tmp_path / "train.py").write_text("x = 1\n")
+    subprocess.run([*git, "add", "outputs/pretrain/lap-tiny.json", "train.py"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "records"], check=True)
+    (tmp_path / "outputs/pretrain/lap-tiny.json").write_text('{"step": 2}')
+    (tmp_path / "dvc.lock").write_text(yaml.safe_dump({**LOCK, "stages": {**LOCK["stages"], "report": {"cmd": "y"}}}))
+    assert tracking.lineage_tags(tmp_path)["git_dirty"] == "false"
+    (tmp_path / "train.py").write_text("x = 2\n")
+    tags = tracking.lineage_tags(tmp_path)
+    assert tags["git_dirty"] == "true" and tags["git_dirty_paths"] == "train.py"
+
     (tmp_path / "dvc.lock").write_text("stages: [unclosed")
     with pytest.raises(ValueError, match=r"dvc.lock: not valid YAML"):
         tracking.lineage_tags(tmp_path)
