@@ -692,7 +692,23 @@ def serve_ping_cmd(url: str | None, params_file: Path, num_requests: int, timeou
     except (ServeError, ConnectionError, ValueError) as exc:
         click.echo(f"ping {url} failed: {exc}", err=True)
         sys.exit(1)
+    except AssertionError as exc:  # websockets' sync client asserts (send_context) when the peer closes mid-handshake
+        if not _raised_in(exc, "websockets"):
+            raise
+        click.echo(f"ping {url} failed: {url} is not a websocket policy server: it closed the connection during the "
+                   "handshake", err=True)  # fmt: skip
+        sys.exit(1)
     click.echo("\n".join(report.lines()))
+
+
+def _raised_in(exc: BaseException, package: str) -> bool:
+    """Whether a frame of `package` is on the exception's traceback."""
+    tb = exc.__traceback__
+    while tb is not None:
+        if f"/{package}/" in tb.tb_frame.f_code.co_filename.replace("\\", "/"):
+            return True
+        tb = tb.tb_next
+    return False
 
 
 # -- sim: robosuite demonstrations and the closed-loop env -----------------------------------------------

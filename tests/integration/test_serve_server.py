@@ -569,3 +569,32 @@ def test_serve_ping_of_a_port_that_is_not_a_policy_server_fails_in_one_line(kind
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output  # no traceback
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"ping {url} failed: {url} "), lines
+
+
+def test_serve_ping_names_a_handshake_the_peer_broke_off(monkeypatch):
+    """websockets' sync client can fail an internal assertion when a plain TCP peer closes while the handshake
+    request is being sent (6 of 200 pings to a banner-and-close port on a loaded machine): `lap serve ping` says
+    so in one line; an AssertionError from anywhere else still propagates."""
+    from click.testing import CliRunner
+    from websockets.sync import client as ws_client
+
+    from lap.cli import main
+
+    def broken_handshake(self, *args, **kwargs):
+        raise AssertionError  # what send_context's `assert self.close_deadline is None` raises
+
+    monkeypatch.setattr(ws_client.ClientConnection, "handshake", broken_handshake)
+    with _not_a_websocket_server("tcp") as url:
+        result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1", "--timeout", "2"])
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
+    assert result.output.strip() == f"ping {url} failed: {url} is not a websocket policy server: it closed the " \
+        "connection during the handshake"  # fmt: skip
+
+    import lap.serve.client as lap_client
+
+    def own_bug(*args, **kwargs):
+        raise AssertionError("lap's own")
+
+    monkeypatch.setattr(lap_client, "ping", own_bug)
+    result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1"])
+    assert isinstance(result.exception, AssertionError) and str(result.exception) == "lap's own"
