@@ -22,6 +22,7 @@ stages:
       - lap/data/readers/tfexample.py
       - lap/data/table.py
       - lap/data/video.py
+      - lap/files.py
       - lap/language_action/__init__.py
       - lap/language_action/config.py
       - lap/language_action/geometry.py
@@ -44,6 +45,9 @@ stages:
       - data/raw:                 # the mirrored sources; kept between runs (transfers resume), not cached
           cache: false
           persist: true
+    metrics:                      # what the run did (seconds, bytes transferred), outside the manifest
+      - outputs/fetch_metrics.json:
+          cache: false
   stats:
     cmd: python -m pipelines.stats --params params.yaml
     deps:
@@ -97,6 +101,9 @@ stages:
       - language_action           # its convention decides the chunks the statistics are taken over
     outs:
       - outputs/stats
+    metrics:                      # the wall time, outside the output: unchanged statistics keep their hash
+      - outputs/stats_metrics.json:
+          cache: false
   shards:
     cmd: python -m pipelines.shards --params params.yaml
     deps:
@@ -171,6 +178,7 @@ stages:
       - lap/data/video.py
       - lap/data/writers/__init__.py
       - lap/data/writers/lerobot.py
+      - lap/files.py
       - lap/language_action/__init__.py
       - lap/language_action/config.py
       - lap/language_action/geometry.py
@@ -187,6 +195,9 @@ stages:
       - sim
     outs:
       - data/sim
+    metrics:                      # wall and CPU seconds, outside the output: the same recording keeps its hash
+      - data/sim_metrics.json:
+          cache: false
   pretrain:
     matrix:
       method: ${pretrain.methods}

@@ -46,6 +46,14 @@ def atomic_write_json(path: str | Path, doc: Any) -> Path:
     return atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=False) + "\n").encode())
 
 
+def timings_path(out_dir: str | Path) -> Path:
+    """Where a stage writes what differs on every run of the same work (wall times, bytes transferred): beside
+    its output, not in it (outputs/shards -> outputs/shards_metrics.json). Inside the output they would change its
+    hash when every file is byte-identical, and DVC would rerun every stage downstream."""
+    out = Path(out_dir)
+    return out.with_name(f"{out.name}_metrics.json")
+
+
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

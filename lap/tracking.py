@@ -112,7 +112,8 @@ def _git(repo_dir: Path, *args: str) -> str | None:
     return done.stdout.strip() if done.returncode == 0 else None
 
 
-def _dvc_out_tags(lock_path: Path) -> dict[str, str]:
+def _lock_outs(lock_path: Path) -> list[dict[str, Any]]:
+    """The `outs` entries of every stage in dvc.lock (each a mapping with at least a path), read once."""
     try:
         lock = yaml.safe_load(lock_path.read_text()) or {}
     except yaml.YAMLError as exc:
@@ -120,11 +121,12 @@ def _dvc_out_tags(lock_path: Path) -> dict[str, str]:
     stages = lock.get("stages", {}) if isinstance(lock, dict) else None
     if not isinstance(stages, dict):
         raise ValueError(f"{lock_path}: expected a mapping under 'stages', got {type(stages).__name__}")
-    tags: dict[str, str] = {}
-    for stage in stages.values():
-        for out in (stage or {}).get("outs", []):
-            if "md5" in out and "path" in out:
-                tags[f"dvc.out.{_TAG_KEY_UNSAFE.sub('_', str(out['path']))}"] = str(out["md5"])
+    return [out for stage in stages.values() for out in ((stage or {}).get("outs") or [])
+            if isinstance(out, dict) and "path" in out]  # fmt: skip
+
+
+def _dvc_out_tags(lock_path: Path, outs: Sequence[Mapping[str, Any]]) -> dict[str, str]:
+    tags = {f"dvc.out.{_TAG_KEY_UNSAFE.sub('_', str(out['path']))}": str(out["md5"]) for out in outs if "md5" in out}
     if len(tags) > _MAX_LINEAGE_OUTS:
         log.warning("%s lists %d outs; tagging the first %d", lock_path, len(tags), _MAX_LINEAGE_OUTS)
         tags = dict(list(tags.items())[:_MAX_LINEAGE_OUTS])
@@ -140,36 +142,21 @@ def _porcelain_paths(status: str) -> list[str]:
     return [line[2:].lstrip().split(" -> ")[-1].strip('"') for line in status.splitlines() if len(line) > 2]
 
 
-def _pipeline_records(lock_path: Path) -> set[str]:
-    """What a run of the pipeline itself rewrites in a clean checkout: dvc.lock and the outputs it lists (the
-    git-tracked metrics files). A change there is the run's own record, not an edit to the code it ran."""
-    if not lock_path.is_file():
-        return set()
-    try:
-        lock = yaml.safe_load(lock_path.read_text()) or {}
-    except yaml.YAMLError:
-        return {lock_path.name}  # _dvc_out_tags names the file's error
-    stages = lock.get("stages") if isinstance(lock, dict) else None
-    outs = {
-        str(out["path"])
-        for stage in (stages.values() if isinstance(stages, dict) else ())
-        for out in ((stage or {}).get("outs") or [])
-        if isinstance(out, dict) and "path" in out
-    }
-    return outs | {lock_path.name}
-
-
 def lineage_tags(repo_dir: Path) -> dict[str, str]:
     """git_sha / git_dirty (or $LAP_GIT_SHA), dvc_lock_md5, `dvc.out.<path>` md5s, dvc_exp; each when present.
     git_dirty counts edits to tracked files other than the pipeline's own records (dvc.lock and its outputs, which
     a run rewrites as it goes); git_dirty_paths names them."""
     tags: dict[str, str] = {}
     lock_path = repo_dir / "dvc.lock"
+    outs = _lock_outs(lock_path) if lock_path.is_file() else []
+    # what a run of the pipeline itself rewrites in a clean checkout: dvc.lock and the outputs it lists (the
+    # git-tracked metrics files); a change there is the run's own record, not an edit to the code it ran
+    records = {str(out["path"]) for out in outs} | ({lock_path.name} if lock_path.is_file() else set())
     if sha := _git(repo_dir, "rev-parse", "HEAD"):
         tags["git_sha"] = sha
         changed = _git(repo_dir, "status", "--porcelain", "--untracked-files=no")
         if changed is not None:
-            edited = sorted(set(_porcelain_paths(changed)) - _pipeline_records(lock_path))
+            edited = sorted(set(_porcelain_paths(changed)) - records)
             tags["git_dirty"] = "true" if edited else "false"
             if edited:
                 tags["git_dirty_paths"] = " ".join(edited)[:_MAX_TAG_CHARS]
@@ -177,7 +164,7 @@ def lineage_tags(repo_dir: Path) -> dict[str, str]:
         tags["git_sha"] = sha
     if lock_path.is_file():
         tags["dvc_lock_md5"] = hashlib.md5(lock_path.read_bytes()).hexdigest()
-        tags |= _dvc_out_tags(lock_path)
+        tags |= _dvc_out_tags(lock_path, outs)
     if exp := os.environ.get("DVC_EXP_NAME"):  # set by `dvc exp run` for the stage commands
         tags["dvc_exp"] = exp
     return tags

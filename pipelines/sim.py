@@ -2,7 +2,8 @@
 
 Reads params.yaml `sim:` and writes one LeRobot v3.0 dataset per (embodiment, task) under
 `<out_dir>/<embodiment>__<task>/` plus `<out_dir>/manifest.json` (episodes, steps, expert success
-rate per embodiment, discarded failures, seconds). Each (embodiment, task) block is one Ray task: a
+rate per embodiment, discarded failures) and, beside the output, `<out_dir>_metrics.json` (data/sim_metrics.json:
+wall and CPU seconds, which differ on every run of the same recording). Each (embodiment, task) block is one Ray task: a
 local Ray instance on this machine's cores, or the cluster when RAY_ADDRESS is set. Deterministic for
 `sim.seed`: episode seeds depend only on (seed, embodiment, task, attempt).
 
@@ -24,11 +25,14 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import Params, SimConfig
+from lap.files import atomic_write_json, timings_path
 from pipelines._stage import stage_main
 
 logger = logging.getLogger("pipelines.sim")
 
 MANIFEST = "manifest.json"
+_TIMING_KEYS = ("seconds", "cpu_seconds")
+"""What a block's row carries that differs on every run: written beside the output, not into its manifest."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -140,6 +144,12 @@ def run(params: Params) -> dict[str, Any]:
         record_job, jobs, executor=cfg.executor, num_cpus=cfg.num_cpus, desc="sim blocks", progress=cfg.progress
     )
     rows = sorted(rows, key=lambda r: (r["held_out"], r["embodiment"], r["task"]))
+    timing = {
+        "seconds": round(time.perf_counter() - start, 2),
+        "cpu_seconds": round(sum(r["cpu_seconds"] for r in rows), 2),  # of the blocks, summed over workers
+        "blocks": [{k: r[k] for k in ("embodiment", "task", *_TIMING_KEYS)} for r in rows],
+    }
+    rows = [{k: v for k, v in r.items() if k not in _TIMING_KEYS} for r in rows]
     manifest = {
         "stage": "sim",
         "out_dir": str(out_dir),
@@ -150,18 +160,17 @@ def run(params: Params) -> dict[str, Any]:
         "discarded_failures": sum(r["failures"] for r in rows),
         "embodiments": summarize(rows),
         "blocks": rows,
-        "cpu_seconds": round(sum(r["cpu_seconds"] for r in rows), 2),  # of the blocks, summed over workers
-        "seconds": round(time.perf_counter() - start, 2),
     }
     (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    atomic_write_json(timings_path(out_dir), timing)  # beside the output: the same recording keeps its hash
     logger.info(
         "sim: %d episodes, %d steps, %d discarded expert failures in %.0f s",
         manifest["episodes"],
         manifest["steps"],
         manifest["discarded_failures"],
-        manifest["seconds"],
+        timing["seconds"],
     )
-    return manifest
+    return manifest | {k: timing[k] for k in ("seconds", "cpu_seconds")}
 
 
 main = stage_main("sim", __doc__, run, logger, num_cpus=True)

@@ -29,6 +29,7 @@ from lap.data.config import FetchConfig, FetchSource
 from lap.data.readers import rlds
 from lap.data.readers.lerobot import LeRobotDataset
 from lap.data.readers.sources import detect_format, lerobot_roots
+from lap.files import atomic_write_json, timings_path
 
 logger = logging.getLogger(__name__)
 
@@ -287,20 +288,24 @@ def run_fetch(cfg: FetchConfig) -> dict[str, Any]:
     prior = _load_prior(manifest_path)
     Path(cfg.data_dir).mkdir(parents=True, exist_ok=True)  # the stage's output, empty when nothing is fetched
     sources = [fetch_source(s, cfg, prior.get(s.name, {})) for s in cfg.all_sources]
+    activity = {  # what this run did, beside the manifest: a fetch that brings nothing new keeps the manifest's bytes
+        "seconds": round(time.time() - start, 3),
+        "bytes_transferred": sum(s.pop("bytes_transferred") for s in sources),
+        "files": {s["name"]: {f["path"]: f.pop("status") for f in s["files"]} for s in sources},
+    }
     manifest = {
         "data_dir": cfg.data_dir,
         "num_sources": len(sources),
         "num_files": sum(s["num_files"] for s in sources),
         "bytes": sum(s["bytes"] for s in sources),
-        "bytes_transferred": sum(s["bytes_transferred"] for s in sources),
-        "seconds": round(time.time() - start, 3),
         "sources": sources,
     }
     manifest_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = manifest_path.with_name(manifest_path.name + ".partial")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, manifest_path)
-    return manifest
+    atomic_write_json(timings_path(manifest_path.parent), activity)  # outputs/fetch -> outputs/fetch_metrics.json
+    return manifest | activity
 
 
 def summarize(manifest: dict[str, Any], manifest_path: str) -> str:

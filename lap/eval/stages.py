@@ -1,10 +1,11 @@
-"""Where a pipeline run's time went: each stage's wall time, read from the manifest it wrote.
+"""Where a pipeline run's time went: each stage's wall time, read from the files it wrote.
 
-Every stage records the seconds of its own work in its manifest (`seconds`: from reading its inputs to
-writing its outputs; the interpreter's start-up and imports, a few seconds per stage, are not in it), the
-shards stage beside its output (outputs/shards_metrics.json), so that the wall time does not change the
-hash of an unchanged shard set. The evaluate stage collects them into analyses.json, so the report can
-show them beside the results.
+Every stage records the seconds of its own work (`seconds`: from reading its inputs to writing its outputs; the
+interpreter's start-up and imports, a few seconds per stage, are not in it). The data stages (sim, stats, shards)
+write them beside their output (lap/files.py timings_path: data/sim_metrics.json, outputs/stats_metrics.json,
+outputs/shards_metrics.json), so that a wall time does not change the hash of an unchanged output; the training
+stages in their manifests. The evaluate stage collects them into analyses.json, so the report can show them
+beside the results.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import Params
+from lap.files import timings_path
 
 logger = logging.getLogger(__name__)
 
@@ -27,20 +29,13 @@ def _seconds(path: Path) -> float | None:
     return float(value) if isinstance(value, int | float) else None
 
 
-def _beside(out_dir: str, suffix: str) -> Path:
-    """outputs/shards -> outputs/shards_metrics.json: lap/data/shards/build.py's metrics_path (which evaluation
-    may not import)."""
-    out = Path(out_dir)
-    return out.with_name(out.name + suffix)
-
-
 def stage_seconds(params: Params) -> dict[str, float]:
     """Stage (or matrix entry, e.g. `pretrain@lap-tiny`) -> seconds, for the stages upstream of evaluate whose
     manifests exist; missing ones are left out."""
     found: dict[str, float | None] = {
-        "sim": _seconds(Path(params.sim.out_dir) / "manifest.json"),
-        "stats": _seconds(Path(params.stats.out_dir) / "manifest.json"),
-        "shards": _seconds(_beside(params.shards.out_dir, "_metrics.json")),
+        "sim": _seconds(timings_path(params.sim.out_dir)),
+        "stats": _seconds(timings_path(params.stats.out_dir)),
+        "shards": _seconds(timings_path(params.shards.out_dir)),
     }
     for stage, folder in (("pretrain", params.pretrain.out_dir), ("finetune", params.finetune.out_dir)):
         for manifest in sorted(Path(folder).glob("*.json")) if Path(folder).is_dir() else []:

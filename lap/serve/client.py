@@ -31,6 +31,17 @@ from lap.serve.request import example_request
 log = logging.getLogger(__name__)
 
 _REFUSALS = {401: "unauthorized", 403: "unauthorized", 503: "overloaded"}
+_CLOSED_IN_HANDSHAKE = "{url} is not a websocket policy server: it closed the connection during the handshake"
+
+
+def _raised_in(exc: BaseException, package: str) -> bool:
+    """Whether a frame of `package` is on the exception's traceback."""
+    tb = exc.__traceback__
+    while tb is not None:
+        if f"/{package}/" in tb.tb_frame.f_code.co_filename.replace("\\", "/"):
+            return True
+        tb = tb.tb_next
+    return False
 
 
 class ServerClosedError(ConnectionError):
@@ -104,9 +115,11 @@ class PolicyClient:
             except websockets.InvalidHandshake as exc:  # a plain TCP or HTTP port, not a websocket server
                 raise ConnectionError(f"{self.url} is not a websocket policy server: {exc}") from None
             except websockets.ConnectionClosed:
-                raise ConnectionError(
-                    f"{self.url} is not a websocket policy server: it closed the connection during the handshake"
-                ) from None
+                raise ConnectionError(_CLOSED_IN_HANDSHAKE.format(url=self.url)) from None
+            except AssertionError as exc:  # websockets' sync client asserts (send_context) when the peer closes
+                if not _raised_in(exc, "websockets"):  # mid-handshake; one of ours still propagates
+                    raise
+                raise ConnectionError(_CLOSED_IN_HANDSHAKE.format(url=self.url)) from None
             except OSError as exc:
                 if time.monotonic() >= deadline:
                     raise ConnectionError(f"no policy server at {self.url} after {timeout_s:g} s: {exc}") from None

@@ -38,8 +38,12 @@ def _check_manifest(out_dir) -> dict:
     assert emb["panda"]["held_out"] is False and emb["panda"]["episodes"] == 1
     assert emb["kinova3"]["held_out"] is True and emb["kinova3"]["expert_success_rate"] == 1.0
     assert {b["embodiment"] for b in manifest["blocks"]} == {"panda", "kinova3"}
-    assert manifest["steps"] == sum(b["steps"] for b in manifest["blocks"]) and manifest["seconds"] > 0
-    assert manifest["cpu_seconds"] == pytest.approx(sum(b["cpu_seconds"] for b in manifest["blocks"]), abs=0.05)
+    assert manifest["steps"] == sum(b["steps"] for b in manifest["blocks"])
+    assert not {"seconds", "cpu_seconds"} & {*manifest, *manifest["blocks"][0]}, "timings belong beside the output"
+    timing = json.loads(out_dir.with_name(f"{out_dir.name}_metrics.json").read_text())
+    assert timing["seconds"] > 0
+    assert [b["embodiment"] for b in timing["blocks"]] == [b["embodiment"] for b in manifest["blocks"]]
+    assert timing["cpu_seconds"] == pytest.approx(sum(b["cpu_seconds"] for b in timing["blocks"]), abs=0.05)
     return manifest
 
 

@@ -573,8 +573,9 @@ def test_serve_ping_of_a_port_that_is_not_a_policy_server_fails_in_one_line(kind
 
 def test_serve_ping_names_a_handshake_the_peer_broke_off(monkeypatch):
     """websockets' sync client can fail an internal assertion when a plain TCP peer closes while the handshake
-    request is being sent (6 of 200 pings to a banner-and-close port on a loaded machine): `lap serve ping` says
-    so in one line; an AssertionError from anywhere else still propagates."""
+    request is being sent (6 of 200 pings to a banner-and-close port on a loaded machine): PolicyClient raises the
+    ConnectionError of any other broken handshake, `lap serve ping` says so in one line, and an AssertionError from
+    anywhere else still propagates."""
     from click.testing import CliRunner
     from websockets.sync import client as ws_client
 
@@ -585,6 +586,10 @@ def test_serve_ping_names_a_handshake_the_peer_broke_off(monkeypatch):
 
     monkeypatch.setattr(ws_client.ClientConnection, "handshake", broken_handshake)
     with _not_a_websocket_server("tcp") as url:
+        from lap.serve.client import PolicyClient
+
+        with pytest.raises(ConnectionError, match="closed the connection during the handshake"):
+            PolicyClient(url, connect_timeout_s=2)
         result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1", "--timeout", "2"])
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
     assert result.output.strip() == f"ping {url} failed: {url} is not a websocket policy server: it closed the " \
@@ -598,3 +603,51 @@ def test_serve_ping_names_a_handshake_the_peer_broke_off(monkeypatch):
     monkeypatch.setattr(lap_client, "ping", own_bug)
     result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1"])
     assert isinstance(result.exception, AssertionError) and str(result.exception) == "lap's own"
+
+
+def test_serve_ping_names_a_peer_that_closed_during_the_handshake(monkeypatch):
+    """websockets raises ConnectionClosed when the peer closes while the opening handshake is under way (a race
+    the port-level tests above cannot force): PolicyClient turns it into one ConnectionError, `lap serve ping`
+    into one line, never a traceback."""
+    import websockets
+    from click.testing import CliRunner
+
+    import lap.serve.client as lap_client
+    from lap.cli import main
+
+    def closed(*args, **kwargs):
+        raise websockets.ConnectionClosed(None, None)
+
+    monkeypatch.setattr(lap_client, "connect", closed)
+    with _not_a_websocket_server("closing") as url:
+        result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1", "--timeout", "2"])
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
+    assert result.output.strip() == f"ping {url} failed: {url} is not a websocket policy server: it closed the " \
+        "connection during the handshake"  # fmt: skip
+
+
+def test_a_server_whose_first_frame_is_not_metadata_is_a_named_error():
+    """A websocket server that answers the handshake but sends a list where the policy server sends its metadata
+    map: PolicyClient says what it expected and got, and `lap serve ping` fails in one line."""
+    from click.testing import CliRunner
+    from websockets.sync.server import serve
+
+    from lap.cli import main
+    from lap.serve.client import PolicyClient
+    from lap.serve.protocol import ServeError, pack
+
+    def not_metadata(ws) -> None:
+        ws.send(pack([1, 2]))
+        with contextlib.suppress(Exception):
+            ws.recv(timeout=5)
+
+    with serve(not_metadata, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        url = f"ws://127.0.0.1:{server.socket.getsockname()[1]}"
+        with pytest.raises(ServeError, match=r"expected the policy server's metadata \(a map\) first, got list"):
+            PolicyClient(url, connect_timeout_s=2)
+        result = CliRunner().invoke(main, ["serve", "ping", url, "-n", "1", "--timeout", "2"])
+        server.shutdown()
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and "expected the policy server's metadata (a map) first, got list" in lines[0], lines

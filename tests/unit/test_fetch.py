@@ -32,6 +32,10 @@ def _rlds_source(root):
     return root
 
 
+ACTIVITY = ("seconds", "bytes_transferred", "files")
+"""What run_fetch returns beside the manifest (written to <manifest dir>_metrics.json, not into the manifest)."""
+
+
 def _cfg(tmp_path, *sources, **kw) -> FetchConfig:
     return FetchConfig(
         data_dir=str(tmp_path / "data"),
@@ -66,16 +70,22 @@ def test_local_source_is_mirrored_with_checksums_and_episode_counts(tmp_path):
     for f in entry["files"]:
         data = (src / f["path"]).read_bytes()
         assert (tmp_path / "data" / "demo" / f["path"]).read_bytes() == data
-        assert f["sha256"] == _sha(data) and f["bytes"] == len(data) and f["status"] == "downloaded"
-    assert json.loads((tmp_path / "out" / "manifest.json").read_text()) == manifest
-    again = run_fetch(cfg)  # nothing changed: nothing transferred
-    assert again["bytes_transferred"] == 0 and {f["status"] for f in again["sources"][0]["files"]} == {"unchanged"}
+        assert f["sha256"] == _sha(data) and f["bytes"] == len(data)
+        assert manifest["files"]["demo"][f["path"]] == "downloaded"
+    written = (tmp_path / "out" / "manifest.json").read_bytes()
+    assert json.loads(written) == {k: v for k, v in manifest.items() if k not in ACTIVITY}
+    activity = json.loads((tmp_path / "out_metrics.json").read_text())  # what the run did, beside the manifest
+    assert activity["bytes_transferred"] == sum(f["bytes"] for f in entry["files"]) and activity["seconds"] >= 0
+    again = run_fetch(cfg)  # nothing changed: nothing transferred, and the manifest keeps its bytes (DVC's hash)
+    assert again["bytes_transferred"] == 0 and set(again["files"]["demo"].values()) == {"unchanged"}
+    assert (tmp_path / "out" / "manifest.json").read_bytes() == written
     # A remote file that changed (same size) is transferred again: its sha256 no longer matches.
     shard = src / "demo-val.tfrecord-00000-of-00001"
     data = bytearray(shard.read_bytes())
     data[-1] ^= 0xFF
     shard.write_bytes(bytes(data))
-    (changed,) = [f for f in run_fetch(cfg)["sources"][0]["files"] if f["status"] != "unchanged"]
+    third = run_fetch(cfg)
+    (changed,) = [f for f in third["sources"][0]["files"] if third["files"]["demo"][f["path"]] != "unchanged"]
     assert changed["path"] == shard.name and changed["sha256"] == _sha(bytes(data))
 
 
@@ -188,13 +198,13 @@ def test_an_interrupted_transfer_resumes_from_the_partial_file(tmp_path):
         run_fetch(_cfg(tmp_path, source, retries=0, chunk_mb=0.001))
     partial = tmp_path / "data" / "flaky" / "shard.tfrecord.partial"
     assert partial.stat().st_size == 20_000
-    (f,) = run_fetch(_cfg(tmp_path, source))["sources"][0]["files"]
-    assert f["status"] == "resumed" and f["sha256"] == _sha(payload) and not partial.exists()
+    done = run_fetch(_cfg(tmp_path, source))
+    (f,) = done["sources"][0]["files"]
+    assert done["files"]["flaky"][f["path"]] == "resumed" and f["sha256"] == _sha(payload) and not partial.exists()
     _FlakyMemory.fail_after = 30_000  # with retries the same run resumes by itself
-    (f,) = run_fetch(_cfg(tmp_path / "retry", source, retries=2, chunk_mb=0.001))["sources"][0]["files"]
-    assert (
-        f["status"] == "resumed" and (tmp_path / "retry" / "data" / "flaky" / "shard.tfrecord").read_bytes() == payload
-    )
+    done = run_fetch(_cfg(tmp_path / "retry", source, retries=2, chunk_mb=0.001))
+    assert done["files"]["flaky"]["shard.tfrecord"] == "resumed"
+    assert (tmp_path / "retry" / "data" / "flaky" / "shard.tfrecord").read_bytes() == payload
 
 
 def test_bad_sources_are_clear_errors(tmp_path):

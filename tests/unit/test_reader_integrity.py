@@ -333,3 +333,41 @@ def test_invalid_utf8_in_the_episode_rows_tasks_names_the_file(root):
     pq.write_table(table.set_column(table.schema.get_field_index("tasks"), "tasks", tasks), root / EPISODES)
     with pytest.raises(DatasetError, match=rf"{root / EPISODES}: not valid UTF-8 text"):
         LeRobotDataset(root)
+
+
+# -- gaps found by reverting each fix (each fails when its fix is reverted) ----------------
+
+
+def test_an_overflowing_shape_whose_wrapped_size_matches_the_cells_names_the_file(src, root, pristine):
+    """[2**62 + 1, 4] on ee_quat (4 values a frame): np.prod wraps the shape's size around to 4, so the cell count
+    agrees and numpy's reshape fails with "cannot reshape" (no file named, not skippable); Python ints do not wrap.
+    (The ee_pos test above has 3 values a frame: its cell count disagrees whether or not the product wraps.)"""
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.state.ee_quat"]["shape"] = [2**62 + 1, 4]
+    _edit_info(root, features=info["features"])
+    with pytest.raises(DatasetError, match=rf"{root / DATA}: episode 0 feature 'observation.state.ee_quat': cells do "
+                       rf"not all have info.json's shape \[{2**62 + 1}, 4\]"):  # fmt: skip
+        LeRobotDataset(root).episode(0, videos=False)
+    counter = SkipCounter()
+    assert list(read_block(_block(src), SkipPolicy(skip_invalid=True), counter, with_images=False)) == []
+    assert counter.skipped_episodes == {"unreadable": 3} and counter.steps_seen == sum(pristine[1])
+
+
+def test_an_rlds_filepath_template_with_an_attribute_is_a_named_error(tmp_path):
+    """`{SPLIT.nope}` in a split's filepathTemplate: an AttributeError from str.format, named like the others."""
+    import numpy as np
+
+    from lap.data.readers import rlds
+    from lap.data.writers.rlds import write_rlds_dataset
+    from tests.helpers.rlds import FLAT_FEATURES, flat_episode
+
+    write_rlds_dataset(tmp_path / "ds", name="flat", features=FLAT_FEATURES,
+                       splits={"train": [[flat_episode(np.random.default_rng(0), 2, 0)]]})  # fmt: skip
+    path = tmp_path / "ds/dataset_info.json"
+    doc = json.loads(path.read_text())
+    for split in doc["splits"]:
+        split["filepathTemplate"] = "{DATASET}-{SPLIT.nope}.{FILEFORMAT}-{SHARD_X_OF_Y}"
+    path.write_text(json.dumps(doc))
+    where = rf"{tmp_path / 'ds'}/dataset_info.json: split 'train'"
+    with pytest.raises(DatasetError, match=rf"{where}: filepathTemplate .*AttributeError"):
+        rlds.list_shards(tmp_path / "ds", "train")

@@ -238,7 +238,8 @@ def test_stats_and_shards_track_the_pretraining_mixture_only(repo_root, tmp_path
     for out in done:  # the stages' inputs and outputs after a run (data/raw: the fetch stage's, empty)
         (repo / out).parent.mkdir(parents=True, exist_ok=True)
         (repo / out).write_text("{}\n")
-    (repo / "outputs/shards_metrics.json").write_text('{"seconds": 1.0}\n')
+    for timing in ("outputs/stats_metrics.json", "outputs/shards_metrics.json"):  # beside the outputs
+        (repo / timing).write_text('{"seconds": 1.0}\n')
     subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
     _dvc(repo, "init", "-q")
     _dvc(repo, "commit", "-f", "-q", "stats", "shards")
@@ -263,33 +264,43 @@ def _tree(root: Path) -> dict[str, bytes]:
 
 
 def test_a_rebuilt_unchanged_shard_set_is_byte_identical_output_and_timed_beside_it(tmp_path_factory, tmp_path):
-    """The stats and shards stages run twice on the same inputs: the shards stage writes the same bytes to every
-    file of its output (its manifest and its copy of the statistics included: DVC hashes the directory); its
-    wall time goes to <out_dir>_metrics.json, which the summary, `lap shards inspect` and the report's stage
+    """The stats and shards stages run twice on the same inputs: each writes the same bytes to every file of its
+    output (the manifests and the shards' copy of the statistics included: DVC hashes the directories); their
+    wall times go to <out_dir>_metrics.json, which the summaries, `lap shards inspect` and the report's stage
     times read."""
     from lap.config import LanguageActionConfig
-    from lap.data.shards.build import build_shards, metrics_path
+    from lap.data.shards.build import build_shards
     from lap.data.shards.report import inspect_shards
-    from lap.data.shards.stats import run_stats
+    from lap.data.shards.stats import run_stats, summary_lines
     from lap.eval.stages import stage_seconds
+    from lap.files import timings_path
     from tests.helpers.shards import cached_build, configs, train_text_tokenizer
 
     root, _, _ = cached_build(tmp_path_factory)
     data, stats, cfg = configs(root, tmp_path)
-    run_stats(data, stats)
+    stats_out = Path(stats.out_dir)
+    counted = run_stats(data, stats)
+    stats_before = _tree(stats_out)
     first = build_shards(data, cfg, LanguageActionConfig(), text_tokenizer_trainer=train_text_tokenizer)
     before = _tree(tmp_path / "shards")
-    timing = json.loads(metrics_path(tmp_path / "shards").read_text())
-    assert metrics_path(tmp_path / "shards") == tmp_path / "shards_metrics.json"
+    timing = json.loads(timings_path(tmp_path / "shards").read_text())
+    assert timings_path(tmp_path / "shards") == tmp_path / "shards_metrics.json"
     assert timing["seconds"] > 0 and timing["rows_per_second"] > 0 and first["seconds"] == timing["seconds"]
     assert not {"seconds", "rows_per_second"} & set(json.loads(before["manifest.json"]))
+    assert "seconds" not in json.loads(stats_before["manifest.json"])
+    assert json.loads(timings_path(stats_out).read_text())["seconds"] == counted["seconds"] > 0
+    assert summary_lines(counted)[-1].endswith(f"; {counted['seconds']:.1f} s")
     run_stats(data, stats)  # both stages rerun (e.g. after a code change), on the same inputs
     build_shards(data, cfg, LanguageActionConfig(), text_tokenizer_trainer=train_text_tokenizer)
+    assert _tree(stats_out) == stats_before
     assert _tree(tmp_path / "shards") == before
     assert " rows/s)" in inspect_shards(tmp_path / "shards", num_samples=1, png=tmp_path / "sheet.png")
-    params = Params.model_validate({"shards": {"out_dir": str(tmp_path / "shards")}})
+    params = Params.model_validate(
+        {"shards": {"out_dir": str(tmp_path / "shards")}, "stats": {"out_dir": str(stats_out)}}
+    )
     times = stage_seconds(params)
-    assert times["shards"] == round(json.loads(metrics_path(tmp_path / "shards").read_text())["seconds"], 1)
+    assert times["shards"] == round(json.loads(timings_path(tmp_path / "shards").read_text())["seconds"], 1)
+    assert times["stats"] == round(json.loads(timings_path(stats_out).read_text())["seconds"], 1)  # the rerun's
 
 
 # -- issue 28, item 10: --suggest proposes the tool centre point and warns about travel no arm makes -----------------

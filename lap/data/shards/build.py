@@ -65,7 +65,7 @@ from lap.data.shards.mixture import SourcePlan, plan_mixture
 from lap.data.shards.samples import SampleSpec, episode_base, episode_samples, row_hash
 from lap.data.shards.stats import EPISODES, GLOBAL, load_stats_manifest
 from lap.data.shards.tokenizers import TokenizerTrainer, save_tokenizers
-from lap.files import atomic_write_json, clear_dir, remove_temporary_files, sha256_file
+from lap.files import atomic_write_json, clear_dir, remove_temporary_files, sha256_file, timings_path
 from lap.hashing import config_fingerprint
 from lap.language_action import NormStats
 from lap.language_action.config import LanguageActionConfig
@@ -393,11 +393,6 @@ def _copy_stats(stats_dir: Path, out: Path) -> None:
     if target.exists():
         shutil.rmtree(target)
     shutil.copytree(stats_dir, target, ignore=shutil.ignore_patterns(EPISODES, ".*"))
-    copied = target / MANIFEST  # the stats stage's wall time out of it: the same statistics, the same bytes
-    if copied.is_file():
-        doc = json.loads(copied.read_text())
-        if isinstance(doc, dict) and "seconds" in doc:
-            atomic_write_json(copied, {k: v for k, v in doc.items() if k != "seconds"})
 
 
 def _block_tasks(
@@ -460,17 +455,9 @@ def build_shards(
     manifest["fingerprint"] = fingerprint
     atomic_write_json(out / MANIFEST, manifest)
     timing = _timing(manifest, time.perf_counter() - start)
-    atomic_write_json(metrics_path(out), timing)
+    atomic_write_json(timings_path(out), timing)
     shutil.rmtree(work)
     return manifest | timing
-
-
-def metrics_path(out_dir: str | Path) -> Path:
-    """The stage's timings, beside `out_dir` (outputs/shards_metrics.json), not in it: wall times differ on every
-    run, and inside the output they would change its hash when every shard file is byte-identical (which reruns
-    every stage downstream under DVC)."""
-    out = Path(out_dir)
-    return out.with_name(f"{out.name}_metrics.json")
 
 
 def _timing(manifest: dict[str, Any], seconds: float) -> dict[str, Any]:

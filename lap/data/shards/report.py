@@ -12,7 +12,7 @@ from PIL import Image, ImageDraw
 
 from lap.data.rows import decode_jpeg, row_to_sample
 from lap.data.shard_files import load_manifest
-from lap.data.shards.build import metrics_path
+from lap.files import timings_path
 from lap.types import LASample
 
 
@@ -80,7 +80,7 @@ def inspect_shards(
 ) -> str:
     """The report `lap shards inspect` prints; writes the contact sheet to `png` (default DIR/contact_sheet.png)."""
     manifest = load_manifest(shards_dir)
-    timing = metrics_path(shards_dir)  # the stage's wall time, kept beside the output (build.py)
+    timing = timings_path(shards_dir)  # the stage's wall time, kept beside the output
     manifest |= json.loads(timing.read_text()) if timing.is_file() else {}
     lines = [f"{shards_dir}: {manifest['format']}", *summary(manifest)]
     samples = first_samples(shards_dir, split, num_samples)

@@ -13,6 +13,7 @@ Outputs under `stats.out_dir`:
     episodes.parquet           every kept episode: source, block, id, steps, embodiment, split
     manifest.json              counts per source (seen, kept, skipped by reason, steps per split),
                                checksums, source versions, the parameters and their fingerprint
+Beside it, `<out_dir>_metrics.json` (outputs/stats_metrics.json): the wall time, which differs on every run.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from lap.data.shards.blocks import (
     source_versions,
 )
 from lap.data.shards.samples import episode_chunks, episode_state
-from lap.files import atomic_write_bytes, atomic_write_json, clear_dir, sha256_file
+from lap.files import atomic_write_bytes, atomic_write_json, clear_dir, sha256_file, timings_path
 from lap.hashing import config_fingerprint
 from lap.language_action import NormStats, RunningStats, global_stats
 from lap.tasks import run_tasks
@@ -234,14 +235,15 @@ def run_stats(data: DataConfig, cfg: StatsConfig, *, convention: str = "exact") 
         "sources": sources,
         "blocks": [{"id": b.id, "source": b.source, "path": b.path, "start": b.start, "stop": b.stop} for b in blocks],
         "episodes": _write_episodes(results, out),
-        "seconds": round(time.perf_counter() - start, 3),
     }
     atomic_write_json(out / MANIFEST, manifest)
     ours = (final / MANIFEST).is_file()  # an earlier stats output: its per-source files may go too
     stale = {p.name for p in final.glob("*.json")} if ours else set()
     clear_dir(final, _OUTPUT_NAMES | stale, "stats output")
     out.rename(final)
-    return manifest
+    timing = {"seconds": round(time.perf_counter() - start, 3)}
+    atomic_write_json(timings_path(final), timing)  # beside the output: the same statistics keep their hash
+    return manifest | timing
 
 
 def summary_lines(manifest: dict[str, Any]) -> list[str]:
@@ -255,8 +257,8 @@ def summary_lines(manifest: dict[str, Any]) -> list[str]:
         )
     g = manifest["global"]
     lines.append(
-        f"global ({g['method']}) over {', '.join(g['sources'])}; held out: {sorted(manifest['held_out'])}; "
-        f"{manifest['seconds']:.1f} s"
+        f"global ({g['method']}) over {', '.join(g['sources'])}; held out: {sorted(manifest['held_out'])}"
+        + (f"; {manifest['seconds']:.1f} s" if "seconds" in manifest else "")
     )
     return lines
 
