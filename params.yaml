@@ -12,7 +12,7 @@ language_action:
   idle_rotation_deg: 10.0
   state_bins: 256
   prompt_state: false           # no state tokens in the prompt (reference: with): the policy must look for the cube
-  default_alignment: flip_x     # rather than follow its own arm (docs/experiments.md: 13/20 without, 2/20 with)
+  default_alignment: flip_x     # rather than follow its own arm (docs/experiments.md "Why the models did not look for the cube")
 
 tracking:
   enabled: true
@@ -45,7 +45,7 @@ model:
   variant: lap                  # lap | pi05_fast | pi0 | vla0 | lap_cotrain
   language_loss_weight: 0.8     # loss = flow + lambda * CE (paper: 0.8 pre-training, 0.4 fine-tuning)
   knowledge_insulation: false   # CPU default, every variant: a VLM from random weights has nothing to insulate (the paper:
-                                # "not required by LAP"; lap 15/30 off vs 1/30 on, docs/experiments.md); null: the variant's
+                                # "not required by LAP"; docs/experiments.md "Knowledge insulation"); null: the variant's
                                 # default (on for lap, pi05_fast, lap_cotrain), as the paper; full-oxe and scaling set null
   attention: sdpa               # sdpa (any device) | flex (FlexAttention block masks, GPU)
   compute_dtype: float32        # bfloat16: autocast matmuls (norms and losses stay float32)
@@ -150,7 +150,7 @@ shards:
   fast_vocab_size: 512          # FAST tokenizer (pi05_fast baseline), fitted on training chunks
   fast_scale: 10.0
   fast_fit_rows: 20000
-  text_vocab_size: 2048         # BPE text tokenizer for the CPU presets (= model.vocab_size of tiny)
+  text_vocab_size: 2048         # BPE text tokenizer for the CPU presets (the model takes its size: match_tokenizer_vocab)
   text_fit_rows: 100000
   executor: ray                 # ray: tasks per block and per shard (the cluster at $RAY_ADDRESS) | local
   num_cpus: null
@@ -198,7 +198,7 @@ serve:
   allow_request_decode_text: false  # may a request switch decode_text on (the most expensive path)
   max_new_tokens: 64
   default_frame: base           # prompt frame when a request has no frame_description (DROID sends none)
-  jpeg_quality: 95              # = shards.jpeg_quality: the model sees the JPEG artifacts it was trained on
+  jpeg_quality: 95              # must equal shards.jpeg_quality (checked): the model sees the JPEG artifacts it trained on
   seed: 0                       # server noise stream; a request may fix its own noise_seed
   max_batch_size: 1             # >1: concurrent requests run as one batch
   batch_timeout_ms: 2.0
@@ -230,7 +230,8 @@ sim:
   progress: true
   closed_loop:
     num_trials: 20              # seeded trials per (embodiment, task)
-    actions_per_query: 4        # of each 16-step chunk (reference DROID client: 8; docs/experiments.md: 4 doubles lap's success)
+    actions_per_query: 4        # of each 16-step chunk: re-plan more often than the reference DROID client's 8
+                                # (docs/experiments.md "Actions executed per query")
     time_limit_s: null          # null: the task's own (lift 10 s, stack and pick_place 16 s)
     seed: 1000                  # trial i starts from seed + i, the same for every policy
     num_videos: 2               # mp4s per (embodiment, task) when a video directory is given
@@ -247,7 +248,7 @@ evaluate:
   use_ema: true
   confidence: 0.95              # Clopper-Pearson and UMAU (Vincent et al. 2024) intervals
   device: auto
-  num_threads: 1                # tiny matmuls: extra threads only contend on a 2-core machine (measured 100x slower)
+  num_threads: 1                # tiny matmuls: extra threads only contend on a 2-core machine (docs/experiments.md "Threads per process")
   offline:
     max_samples_per_split: 64   # robot rows from the start of val and of each eval/<embodiment> split
     batch_size: 32
@@ -268,17 +269,17 @@ evaluate:
     trials_per_task: 10
     trials:
       num_trials: 20            # per held-out (arm, task), as the paper
-      actions_per_query: 4        # = sim.closed_loop (docs/experiments.md measures 2, 4 and 8)
+      actions_per_query: 4        # must equal sim.closed_loop's (checked; docs/experiments.md measures 2, 4 and 8)
       time_limit_s: null        # null: the task's own (lift 10 s, stack 16 s)
       seed: 100000              # trial i starts from seed + i for every method: test seeds (seed_ranges), checked
                                 # against the demonstrations' seeds
       num_videos: 1             # mp4s per (embodiment, task) and method, logged to MLflow
       render: true
-    image_size: 64              # = sim.image_size
-    fps: 10                     # = sim.fps
+    image_size: 64              # must equal sim.image_size (checked)
+    fps: 10                     # must equal sim.fps (checked)
     flow_steps: 10
     frame: base
-    jpeg_quality: 95            # = shards.jpeg_quality
+    jpeg_quality: 95            # must equal shards.jpeg_quality (checked)
     safety:                     # the policy server's limits
       mode: clip
       max_step_translation_m: 0.05
@@ -350,7 +351,7 @@ pretrain:
     find_unused_parameters: null
     backend: auto
   ray:
-    num_workers: 2              # 2 DDP ranks: 1.3x the samples/s of one 2-thread rank (benchmarks/train.py)
+    num_workers: 2              # 2 DDP ranks train faster than one 2-thread rank (docs/experiments.md "Throughput")
     use_gpu: false
     cpus_per_worker: 1          # Ray's reservation (the threads are num_threads): the driver keeps a budget
     storage_path: outputs/ray_results
@@ -487,8 +488,8 @@ profiles:
     set:
       sim.held_out_embodiments: [ur5e, kinova3, custom_panda, jaco, xarm7]
       sim.tasks: [lift, stack]
-      data.mixture: sim-tasks                    # lift and stack as two sources of equal share: by steps, stack was 63%
-      data.balance_weights: false                # of the rows (its episodes are 3x longer) and lift fell to 5/30
+      data.mixture: sim-tasks                    # lift and stack as two sources of equal share: balanced by steps,
+      data.balance_weights: false                # stack's longer episodes crowd lift out (docs/experiments.md "The study profile")
       pretrain.num_steps: 3000                   # twice the default's: each task gets the default's 1,500 steps' share
       shards.vqa_fraction: 0.3                   # the motion-prediction VQA rows lap_cotrain reads (others skip them)
       pretrain.methods: [lap, pi05_fast, pi0, vla0, lap_cotrain]

@@ -12,7 +12,7 @@ those of the loop's own metrics over the second half of the run (the first half 
 - data-loader wait fraction: the share of wall time the loop waited for its next batch;
 - scaling efficiency = samples/s with 2 workers / (2 x samples/s with 1 worker);
 - workers vs threads: one worker with 2 threads against 2 one-thread workers at the same global batch
-  (the embedded default trains one rank on both cores: docs/results.md).
+  (docs/experiments.md "Throughput"; the embedded default trains two 1-thread ranks).
 
 The shards are generated here (sim-like LeRobot datasets -> stats -> shards) unless --shards names
 a shards directory. `lap train` runs the same loop under Ray; Ray adds start-up time, not step time.

@@ -78,6 +78,13 @@ def config_profile(name: str | None, params_file: Path) -> None:
     click.echo(" ".join(f"-S {item}" for item in overrides))
 
 
+@config.command("dump")
+def config_dump() -> None:
+    """Print the models' defaults as a params file, in params.yaml's section order, each key under its
+    documentation. params.yaml holds the same values except the declared overrides (lap.config.DEFAULT_OVERRIDES)."""
+    click.echo(config_mod.dump_defaults(), nl=False)
+
+
 # -- operations: MLflow server, local Ray head ---------------------------------------------------------
 
 _PARAMS_OPTION = click.option(
@@ -692,23 +699,7 @@ def serve_ping_cmd(url: str | None, params_file: Path, num_requests: int, timeou
     except (ServeError, ConnectionError, ValueError) as exc:
         click.echo(f"ping {url} failed: {exc}", err=True)
         sys.exit(1)
-    except AssertionError as exc:  # websockets' sync client asserts (send_context) when the peer closes mid-handshake
-        if not _raised_in(exc, "websockets"):
-            raise
-        click.echo(f"ping {url} failed: {url} is not a websocket policy server: it closed the connection during the "
-                   "handshake", err=True)  # fmt: skip
-        sys.exit(1)
     click.echo("\n".join(report.lines()))
-
-
-def _raised_in(exc: BaseException, package: str) -> bool:
-    """Whether a frame of `package` is on the exception's traceback."""
-    tb = exc.__traceback__
-    while tb is not None:
-        if f"/{package}/" in tb.tb_frame.f_code.co_filename.replace("\\", "/"):
-            return True
-        tb = tb.tb_next
-    return False
 
 
 # -- sim: robosuite demonstrations and the closed-loop env -----------------------------------------------

@@ -9,11 +9,16 @@ tracking, retraining, profiles).
 Every section forbids unknown keys, so a typo in params.yaml is an error that names the key path
 (`language_action.rotation_step_deg: must be > 0, got -5`) rather than a silently ignored value.
 Each stage reads only its own section.
+
+The models are the one source of defaults: params.yaml holds the same values except the declared
+DEFAULT_OVERRIDES (tests/unit/test_config_defaults.py), values that must be equal are checked (EQUAL_KEYS), and
+`lap config dump` renders the defaults as a commented params file (dump_defaults).
 """
 
 from __future__ import annotations
 
 import re
+import textwrap
 from pathlib import Path
 from typing import Any, Literal
 
@@ -35,7 +40,13 @@ from lap.data.config import (  # noqa: F401 (re-exported: params sections of lap
     StatsConfig,
 )
 from lap.language_action.config import LanguageActionConfig
-from lap.model.config import DecoderConfig, ModelConfig, ModelVariant, VisionConfig  # noqa: F401 (re-exported)
+from lap.model.config import (  # noqa: F401 (re-exported)
+    DecoderConfig,
+    ModelConfig,
+    ModelVariant,
+    VisionConfig,
+    preset_dump,
+)
 from lap.sections import ConfigError, FieldError, Section, deep_merge  # noqa: F401 (re-exported)
 from lap.sim.config import (  # noqa: F401 (re-exported)
     ClosedLoopConfig,
@@ -43,6 +54,7 @@ from lap.sim.config import (  # noqa: F401 (re-exported)
     SimConfig,
     check_arms_and_tasks,
 )
+from lap.sim.embodiments import HELD_OUT_ARMS
 
 # --------------------------------------------------------------------------------------------------
 # tracking: MLflow tracking store, experiment naming, model registry and the local server
@@ -182,7 +194,7 @@ class ServeConfig(Section):
     """Matmul dtype; auto: bfloat16 on cuda, the checkpoint's setting on cpu (bfloat16 with bf16 weights)."""
     weights_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     """Parameter dtype; auto: bfloat16 when the matmuls run in bfloat16 on cuda (halves the weight reads),
-    else float32. bfloat16 on cpu halves the parameters (lap-3b: 6.7 GB, RSS 8.6 GB against 13.4) and needs
+    else float32. bfloat16 on cpu halves the parameters' memory (docs/scaling.md measures lap-3b's) and needs
     bf16 matmuls."""
     compile: bool = False
     """torch.compile each joint layer and the vision tower at start-up (GPU option)."""
@@ -204,8 +216,8 @@ class ServeConfig(Section):
     default_frame: Literal["base", "end_effector"] = "base"
     """Frame named in the prompt when a request has no frame_description (the DROID client sends none)."""
     jpeg_quality: int = Field(95, ge=1, le=100)
-    """Camera images are JPEG-coded as the shards store them (shards.jpeg_quality), so the model sees
-    what it trained on."""
+    """Camera images are JPEG-coded as the shards store them, so the model sees what it trained on; must equal
+    shards.jpeg_quality (EQUAL_KEYS)."""
     seed: int = 0
     """Seed of the server's noise stream (a request may fix its own with `noise_seed`)."""
     max_batch_size: int = Field(1, ge=1)
@@ -478,19 +490,44 @@ def _pretrain_overrides() -> dict[str, dict[str, Any]]:
 
 
 class PretrainConfig(TrainConfig):
-    """The pretrain stage (a DVC matrix over methods) and the model-size study (pretrain_scaling)."""
+    """The pretrain stage (a DVC matrix over methods) and the model-size study (pretrain_scaling). CPU defaults,
+    sized for ~5 minutes per method on 2 cores (docs/experiments.md measures the levers)."""
+
+    num_steps: int = Field(1500, gt=0)
+    """Optimizer steps (paper: 40,000)."""
+    global_batch_size: int | None = Field(32, gt=0)
+    """Samples per optimizer step over all ranks (paper: 2048); gradient accumulation fills the gap to micro-batch
+    x workers. None: micro_batch_size x world size."""
+    micro_batch_size: int | None = Field(16, gt=0)
+    """Samples per forward/backward on one rank: 2 ranks x 16 = the global batch. None: loader.batch_size."""
+    log_every: int = Field(50, gt=0)
+    """Steps between logged training metrics."""
+    val_every: int | None = Field(500, gt=0)
+    """Steps between validations on the val split and every held-out embodiment (and one at the end). None: no
+    validation."""
+    checkpoint_every: int = Field(500, gt=0)
+    """Steps between checkpoints (one is always written at the end; paper: 1000)."""
+    num_threads: int | None = Field(1, gt=0)
+    """torch intra-op threads per worker: two 1-thread DDP ranks use both cores. None: the CPUs Ray reserves for
+    it (at least 1), all cores locally."""
+    optim: OptimConfig = OptimConfig(lr=3e-3, warmup_steps=100, schedule="cosine")
+    """Optimizer and learning-rate schedule. CPU default: lr 3e-3 (tiny models from scratch reach 1e-3's loss in
+    half the steps), 100 warmup steps, cosine to end_lr over the run; the paper: 1e-4, 5000, constant."""
+    ray: RayTrainConfig = RayTrainConfig(num_workers=2, cpus_per_worker=1)
+    """Worker group: 2 DDP ranks (more samples/s than one 2-thread rank: docs/experiments.md, "Throughput"), 1 CPU
+    reserved each (the threads are num_threads; the driver keeps a budget); storage, retries, kept checkpoints."""
 
     methods: tuple[ModelVariant, ...] = ("lap", "pi05_fast", "pi0", "vla0")
     """Methods the pretrain stage trains (its DVC matrix): LAP and the three replicated baselines."""
     model_overrides: dict[str, dict[str, Any]] = Field(default_factory=_pretrain_overrides)
     """Per method, model keys that differ from the model section (pi05_fast and vla0: lambda 0.6 as the paper's
     replicated baselines; vla0: 4-step chunks (the actions closed loop executes per query), 256 text tokens: the
-    reference's 10 steps take 2.5x the step time)."""
+    reference's 10 steps make a longer sequence and slower steps)."""
     scaling_method: ModelVariant = "lap"
     """Method of the model-size study (the pretrain_scaling stage)."""
-    scaling_presets: tuple[str, ...] = ("scale-s", "scale-m", "scale-l")
-    """Presets of the model-size study (its DVC matrix)."""
-    scaling_num_steps: int | None = Field(60, gt=0)
+    scaling_presets: tuple[str, ...] = ()
+    """Presets of the model-size study (its DVC matrix); the scaling-cpu profile sets scale-s, scale-m, scale-l."""
+    scaling_num_steps: int | None = Field(1000, gt=0)
     """Optimizer steps of every model-size run (the same data budget for each size). None: num_steps."""
     out_dir: str = "outputs/pretrain"
     """One <method>-<preset>.json per run: MLflow run id, checkpoint path, final metrics."""
@@ -538,6 +575,17 @@ class PretrainSeedsConfig(Section):
 
 class FinetuneConfig(TrainConfig):
     """The finetune stage: a pre-trained checkpoint on a held-out embodiment with N demonstrations."""
+
+    num_steps: int = Field(60, gt=0)
+    """Optimizer steps."""
+    val_every: int | None = Field(30, gt=0)
+    """Steps between validations (and one at the end). None: no validation."""
+    checkpoint_every: int = Field(30, gt=0)
+    """Steps between checkpoints (one is always written at the end)."""
+    optim: OptimConfig = OptimConfig(lr=5e-4, warmup_steps=10)
+    """Optimizer and learning-rate schedule (reference, LIBERO: lr 5e-5, 1000 warmup steps)."""
+    ray: RayTrainConfig = RayTrainConfig(num_workers=2)
+    """Worker group, storage, retries, kept checkpoints."""
 
     methods: tuple[ModelVariant, ...] = ("lap",)
     """Pre-trained methods fine-tuned (the finetune stage's DVC matrix)."""
@@ -632,17 +680,18 @@ class SweepConfig(Section):
 class OfflineEvalConfig(Section):
     """Offline metrics of a checkpoint on the val split (seen) and every eval/<embodiment> split (unseen)."""
 
-    max_samples_per_split: int | None = Field(256, gt=0)
+    max_samples_per_split: int | None = Field(64, gt=0)
     """Robot rows read from the start of each evaluation split (the splits are shuffled). None: every row."""
     batch_size: int = Field(32, gt=0)
     """Samples per forward."""
     flow_steps: int = Field(10, gt=0)
     """Euler steps when sampling chunks for the action prediction error (reference: 10)."""
-    decode_samples: int = Field(32, ge=0)
-    """Rows per (split, dataset, embodiment) group decoded greedily for the decode accuracy (LAP variants)."""
+    decode_samples: int = Field(64, ge=0)
+    """Rows per (split, dataset, embodiment) group decoded greedily for the decode accuracy (LAP variants); 64:
+    every row read."""
     decode_max_tokens: int = Field(64, gt=0)
     """Longest decoded answer, in tokens."""
-    tsne_samples: int = Field(64, ge=0)
+    tsne_samples: int = Field(32, ge=0)
     """Rows per group whose answer embeddings enter the t-SNE (variants with answer tokens)."""
     seed: int = 0
     """Seed of the flow noise and times, and of the bootstrap over episodes; the same for every method."""
@@ -657,13 +706,14 @@ class ClosedLoopEvalConfig(Section):
     """Run the closed-loop evaluation at all."""
     seen_embodiments: tuple[str, ...] = ("panda", "sawyer", "iiwa")
     """Training embodiments evaluated (lap/sim/embodiments.py)."""
-    unseen_embodiments: tuple[str, ...] = ("ur5e", "kinova3", "custom_panda")
-    """Held-out embodiments evaluated zero-shot."""
-    tasks: tuple[str, ...] = ("lift", "stack", "pick_place")
+    unseen_embodiments: tuple[str, ...] = HELD_OUT_ARMS
+    """Held-out embodiments evaluated zero-shot (the study profile: every arm it holds out)."""
+    tasks: tuple[str, ...] = ("lift",)
     """Tasks on every embodiment (lap/sim/tasks.py)."""
-    trials: ClosedLoopConfig = ClosedLoopConfig(seed=100_000)
+    trials: ClosedLoopConfig = ClosedLoopConfig(seed=100_000, num_videos=1)
     """Trials per (embodiment, task) (default 20, as the paper), their seeds (the same for every method; by
-    default the first of EvaluateConfig.seed_ranges.test), actions per query, time limit and videos."""
+    default the first of EvaluateConfig.seed_ranges.test), actions per query (must equal sim.closed_loop's), time
+    limit and videos (one mp4 per pair and method, logged to MLflow)."""
     seen_trials: int | None = Field(None, gt=0)
     """Trials per seen (embodiment, task); None: trials.num_trials (held-out pairs always get that)."""
     executor: Literal["ray", "local"] = "ray"
@@ -674,15 +724,15 @@ class ClosedLoopEvalConfig(Section):
     trials_per_task: int = Field(10, gt=0)
     """Trials per Ray task (a block of consecutive seeds of one embodiment and task)."""
     image_size: int = Field(64, ge=8)
-    """Rendered camera size; match sim.image_size (what the demonstrations were recorded at)."""
+    """Rendered camera size; must equal sim.image_size (what the demonstrations were recorded at; EQUAL_KEYS)."""
     fps: int = Field(10, gt=0)
-    """Control rate; match sim.fps."""
+    """Control rate; must equal sim.fps (EQUAL_KEYS)."""
     flow_steps: int = Field(10, gt=0)
     """Euler steps per predicted chunk."""
     frame: Literal["base", "end_effector"] = "base"
     """Frame named in the prompt (the reference's DROID client names none, so base)."""
     jpeg_quality: int = Field(95, ge=1, le=100)
-    """Camera images are JPEG-coded as the shards stored them (match shards.jpeg_quality)."""
+    """Camera images are JPEG-coded as the shards stored them; must equal shards.jpeg_quality (EQUAL_KEYS)."""
     safety: SafetyConfig = SafetyConfig()
     """Per-step and workspace limits applied to every chunk, as the policy server applies them."""
 
@@ -701,7 +751,7 @@ class SeedRangesConfig(Section):
     episode_seeds, hashed below 2**31): the evaluate stage checks every trial seed against it at run time."""
 
     tuning: tuple[int, int] = (1000, 99_999)
-    """Inclusive [first, last]: the trials every recipe and lever was chosen on (docs/results.md: 1000+ and
+    """Inclusive [first, last]: the trials every recipe and lever was chosen on (docs/experiments.md: 1000+ and
     5000-5019; `lap sim` closed loops start at sim.closed_loop.seed 1000). Never reported as a result."""
     test: tuple[int, int] = (100_000, 199_999)
     """Inclusive [first, last]: the trials reported as results; nothing is chosen on them."""
@@ -745,12 +795,13 @@ class EvaluateConfig(Section):
     """The pretrain stages' manifests (<method>-<preset>.json: MLflow run id, checkpoint)."""
     finetune_dir: str | None = "outputs/finetune"
     """The finetune stage's manifests (<method>-<embodiment>-<n>.json). None: no fine-tuning analyses."""
-    methods: tuple[ModelVariant, ...] = ("lap", "pi05_fast", "pi0")
+    methods: tuple[ModelVariant, ...] = ("lap", "pi05_fast", "pi0", "vla0")
     """Methods compared; each needs a pretrain manifest at `preset` (a missing one is an error)."""
     preset: str = "tiny"
     """Model preset of the compared checkpoints."""
-    scaling_presets: tuple[str, ...] = ("scale-s", "scale-m", "scale-l")
-    """The size family: every method with pretrain manifests at two or more of these presets gets scaling curves."""
+    scaling_presets: tuple[str, ...] = ()
+    """The size family: every method with pretrain manifests at two or more of these presets gets scaling curves
+    (the scaling-cpu profile sets scale-s, scale-m, scale-l)."""
     out_dir: str = "outputs/evaluate"
     """metrics.json (dvc metrics), plots/*.csv (dvc plots), results.json, videos/, manifest.json."""
     use_ema: bool = True
@@ -759,13 +810,15 @@ class EvaluateConfig(Section):
     """Level of every success interval (Clopper-Pearson and the UMAU interval of Vincent et al. 2024)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where the checkpoints run; auto: cuda when available."""
-    num_threads: int | None = Field(None, gt=0)
-    """torch intra-op threads. None: torch's default (every core)."""
+    num_threads: int | None = Field(1, gt=0)
+    """torch intra-op threads: tiny matmuls only contend with more on a 2-core machine (docs/experiments.md,
+    "Threads per process").
+    None: torch's default (every core)."""
     offline: OfflineEvalConfig = OfflineEvalConfig()
     """Losses, token accuracy, action error and decode accuracy per group, seen vs unseen."""
     closed_loop: ClosedLoopEvalConfig = Field(default_factory=ClosedLoopEvalConfig)
     """Closed-loop success with intervals on seen and unseen embodiments."""
-    finetune_trials: int | None = Field(None, gt=0)
+    finetune_trials: int | None = Field(20, gt=0)
     """Trials per task of each fine-tuned checkpoint on its target embodiment (data and compute efficiency).
     None: closed_loop.trials.num_trials."""
     seed_runs: tuple[str, ...] = ()
@@ -804,6 +857,8 @@ class EvaluateConfig(Section):
         trials = cl.get("trials", {}) if isinstance(cl, dict) else None
         if not isinstance(trials, dict) or "seed" in trials:
             return raw
+        if "trials" not in cl:  # the field's default trials (ClosedLoopEvalConfig.trials), at the role's seed
+            trials = ClosedLoopEvalConfig.model_fields["trials"].default.model_dump(exclude={"seed"})
         role, ranges = raw.get("role", "test"), raw.get("seed_ranges", {})
         found = ranges.get(role) if isinstance(ranges, dict) else getattr(ranges, str(role), None)
         first = (found or getattr(SeedRangesConfig(), str(role), (None,)))[0]
@@ -878,10 +933,10 @@ class RetrainEvalConfig(Section):
     """Evaluate the EMA weights (the raw weights when a checkpoint has none)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where the checkpoints run; auto: cuda when available."""
-    num_threads: int | None = Field(None, gt=0)
+    num_threads: int | None = Field(1, gt=0)
     """torch intra-op threads. None: torch's default."""
-    offline: OfflineEvalConfig = OfflineEvalConfig()
-    """Offline metrics (lap.eval.offline), with the same noise seeds for both models."""
+    offline: OfflineEvalConfig = OfflineEvalConfig(decode_samples=0, tsne_samples=0)
+    """Offline metrics (lap.eval.offline), with the same noise seeds for both models (no decodes, no t-SNE)."""
     closed_loop: ClosedLoopEvalConfig | None = None
     """Closed-loop trials (lap.eval.closed_loop): the same embodiments, tasks and trial seeds for both models.
     None: the evaluate stage's closed_loop section (its embodiments, tasks, trial counts and the tasks' own time
@@ -1022,32 +1077,114 @@ class ProfileConfig(Section):
 
 
 def _default_model() -> ModelConfig:
-    return ModelConfig.model_validate({"preset": "tiny"})
+    """The embedded default's model: the tiny preset without knowledge insulation (a VLM from random weights has
+    nothing to insulate; the paper: "not required by LAP"), its tower on 8-px patches with the 8 x 8 grid pooled to
+    4 x 4 tokens per view (finer patches localize the cube at the preset's sequence length; docs/experiments.md)."""
+    return ModelConfig.model_validate(
+        {"preset": "tiny", "knowledge_insulation": False, "vision": {"patch_size": 8, "pool": 2}}
+    )
+
+
+DEFAULT_OVERRIDES: dict[str, str] = {
+    "language_action.prompt_state": "the reference's prompt carries state tokens, and so does every "
+    "LanguageActionConfig() of library code; the embedded default drops them so that the policy must find the "
+    "cube in the images rather than follow its own arm (docs/experiments.md)",
+    "finetune.target_embodiment": "the default names the held-out arm it fine-tunes on (ur5e, the first of "
+    "sim.held_out_embodiments); the model's None takes the first held-out embodiment of whatever shards are given",
+    "retrain.gate.closed_loop.min_improvement": "the CPU demo's gate: a challenger as good as the champion is "
+    "promoted (the tiny models' success is too low for a superiority test to pass); the model's 0.05 is for a real "
+    "deployment with >= 20 trials per (embodiment, task) (docs/retraining.md)",
+    "retrain.gate.closed_loop.require_significance": "the CPU demo's gate, as min_improvement; a real deployment "
+    "keeps the model's paired test (docs/retraining.md)",
+    "profiles": "named override sets exist only in params.yaml (no stage reads them); the model has none",
+}
+"""Key path -> reason for each key where params.yaml (the embedded default) deliberately differs from the models'
+default; every other key params.yaml holds equals the default (tests/unit/test_config_defaults.py,
+`default_disagreements`). A path also covers the keys below it."""
+
+EQUAL_KEYS: tuple[tuple[str, str, str], ...] = (
+    ("serve.jpeg_quality", "shards.jpeg_quality", "the served model sees the JPEG artifacts it was trained on"),
+    ("evaluate.closed_loop.jpeg_quality", "shards.jpeg_quality", "the policy sees the JPEG artifacts it trained on"),
+    ("evaluate.closed_loop.image_size", "sim.image_size", "trials render at the demonstrations' camera size"),
+    ("evaluate.closed_loop.fps", "sim.fps", "trials run at the demonstrations' control rate"),
+    (
+        "evaluate.closed_loop.trials.actions_per_query",
+        "sim.closed_loop.actions_per_query",
+        "the evaluation executes chunks as the `lap sim eval` runs its recipe was chosen on did",
+    ),
+    ("retrain.evaluation.closed_loop.jpeg_quality", "shards.jpeg_quality", "as evaluate.closed_loop's"),
+    ("retrain.evaluation.closed_loop.image_size", "sim.image_size", "as evaluate.closed_loop's"),
+    ("retrain.evaluation.closed_loop.fps", "sim.fps", "as evaluate.closed_loop's"),
+    (
+        "retrain.evaluation.closed_loop.trials.actions_per_query",
+        "sim.closed_loop.actions_per_query",
+        "as evaluate.closed_loop's",
+    ),
+)
+"""(key, other key, why): values that must be equal, checked by Params (a key under a section that is None, such
+as retrain.evaluation.closed_loop left to the evaluate stage's, is not checked)."""
+
+_MISSING = object()
+
+
+def _lookup_path(node: Any, path: str) -> Any:
+    for part in path.split("."):
+        node = node.get(part, _MISSING) if isinstance(node, dict) else getattr(node, part, _MISSING)
+        if node is _MISSING or node is None:
+            return _MISSING
+    return node
 
 
 class Params(Section):
-    """params.yaml. Each field is one stage's section."""
+    """params.yaml. Each field is one stage's section, in params.yaml's order."""
 
     language_action: LanguageActionConfig = LanguageActionConfig()
+    """The language-action text format, windows, idle filter, prompt and convention (shards and checkpoints)."""
     tracking: TrackingConfig = TrackingConfig()
+    """MLflow: tracking store, experiment names, model registry, the local server."""
     ray: RayConfig = RayConfig()
+    """The local Ray head (`lap ray start`) and the Jobs API address."""
     model: ModelConfig = Field(default_factory=_default_model)
+    """The model: a preset (`lap model info PRESET`) and the keys that differ from it."""
     fetch: FetchConfig = FetchConfig()
+    """Mirroring dataset sources into data/raw."""
     data: DataConfig = DataConfig()
+    """What the stats and shards stages read (mixtures of sources) and how episodes are split."""
     stats: StatsConfig = StatsConfig()
+    """Normalization statistics."""
     shards: ShardsConfig = ShardsConfig()
+    """The shuffled language-action shards and their tokenizers."""
     loader: LoaderConfig = LoaderConfig()
-    sim: SimConfig = Field(default_factory=SimConfig)
+    """The streaming loader: batches, order, augmentation."""
     serve: ServeConfig = ServeConfig()
-    pretrain: PretrainConfig = PretrainConfig()
-    pretrain_seeds: PretrainSeedsConfig = PretrainSeedsConfig()
-    finetune: FinetuneConfig = FinetuneConfig()
-    sweep: SweepConfig = SweepConfig()
+    """The websocket policy server."""
+    sim: SimConfig = Field(default_factory=SimConfig)
+    """The simulator's demonstrations (the embedded default's data) and `lap sim eval`'s closed loops."""
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig)
+    """Offline metrics and closed-loop success of the compared methods."""
     report: ReportConfig = ReportConfig()
+    """The comparison report built from the evaluate stage's MLflow run."""
+    pretrain: PretrainConfig = PretrainConfig()
+    """Pre-training of every method (and the model-size study)."""
+    pretrain_seeds: PretrainSeedsConfig = PretrainSeedsConfig()
+    """More training seeds of the pretrain stage's methods."""
+    finetune: FinetuneConfig = FinetuneConfig()
+    """Fine-tuning pre-trained checkpoints on a held-out embodiment."""
+    sweep: SweepConfig = SweepConfig()
+    """Grids of pre-training runs (`pipelines.sweep`)."""
     retrain: RetrainConfig = Field(default_factory=RetrainConfig)
+    """Scheduled retraining with a champion/challenger gate (`lap retrain`, docs/retraining.md)."""
     profiles: dict[str, ProfileConfig] = {}
-    """Named override sets (default, full-oxe, scaling); no stage reads this section."""
+    """Named override sets (default, study, full-oxe, ...); no stage reads this section."""
+
+    @model_validator(mode="after")
+    def _equal_keys(self) -> Params:
+        for key, other, why in EQUAL_KEYS:
+            mine, theirs = _lookup_path(self, key), _lookup_path(self, other)
+            if mine is not _MISSING and theirs is not _MISSING and mine != theirs:
+                # field "": the message itself starts with the key path and names both keys
+                raise FieldError("", f"{key} ({mine!r}) must equal {other} ({theirs!r}): {why}")
+        return self
 
     @model_validator(mode="after")
     def _finetune_mixture_exists(self) -> Params:
@@ -1248,3 +1385,98 @@ def _flow(value: Any) -> str:
 def dump_params(params: Params) -> str:
     """The resolved configuration as YAML (every default filled in)."""
     return yaml.safe_dump(params.model_dump(mode="json"), sort_keys=False)
+
+
+# --------------------------------------------------------------------------------------------------
+# One source of defaults: params.yaml against the models, and the models rendered as a commented params file
+# --------------------------------------------------------------------------------------------------
+
+
+def _full_dump(params: Params) -> dict[str, Any]:
+    """params as JSON-like data, the model section expanded from its preset (every architecture key written)."""
+    dump = params.model_dump(mode="json")
+    if params.model.preset is not None:
+        dump["model"] = deep_merge(preset_dump(params.model.preset, mode="json"), dump["model"])
+    return dump
+
+
+def _overridden(path: str) -> bool:
+    return any(path == key or path.startswith(key + ".") for key in DEFAULT_OVERRIDES)
+
+
+def default_disagreements(raw: dict[str, Any]) -> list[str]:
+    """`<key path>: params.yaml <value>, default <value>` for every key of a parsed params file whose validated value
+    differs from the models' default (Params()), except the declared DEFAULT_OVERRIDES. Keys the file leaves out take
+    the default, so they cannot disagree."""
+    given, default = _full_dump(validate_params(raw)), _full_dump(Params())
+    found: list[str] = []
+
+    def walk(raw_node: dict[str, Any], given_node: Any, default_node: Any, path: str) -> None:
+        for key, value in raw_node.items():
+            where = f"{path}.{key}" if path else str(key)
+            if _overridden(where):
+                continue
+            mine = given_node.get(key, _MISSING) if isinstance(given_node, dict) else _MISSING
+            theirs = default_node.get(key, _MISSING) if isinstance(default_node, dict) else _MISSING
+            if isinstance(value, dict) and isinstance(mine, dict) and isinstance(theirs, dict):
+                walk(value, mine, theirs, where)
+            elif mine != theirs:
+                shown = "no default" if theirs is _MISSING else f"default {theirs!r}"
+                found.append(f"{where}: params.yaml {mine!r}, {shown}")
+
+    walk(raw, given, default, "")
+    return found
+
+
+def _comment(text: str | None, indent: str) -> list[str]:
+    """A field's documentation as `# ` lines, one per paragraph line, at `indent`."""
+    if not text:
+        return []
+    width = 116 - len(indent)
+    lines = [part for line in text.strip().splitlines() for part in textwrap.wrap(line.strip(), width) or [""]]
+    return [f"{indent}# {line}".rstrip() for line in lines]
+
+
+def _yaml_value(value: Any) -> str:
+    """A value in YAML flow style on one line (`[a, b]`, `{k: v}`, `null`, `1.0e-08`)."""
+    text = yaml.safe_dump(value, default_flow_style=True, width=10**9, sort_keys=False)
+    return text.strip().removesuffix("...").strip()  # a bare scalar's document ends with "..."
+
+
+def _render(section: Any, data: dict[str, Any], indent: str, path: str) -> list[str]:
+    """`data` (a section's dump) as YAML lines, each key preceded by its field's documentation in `section` (and,
+    for a declared override, params.yaml's reason)."""
+    fields = type(section).model_fields if isinstance(section, Section) else {}
+    lines: list[str] = []
+    for key, value in data.items():
+        child, where = getattr(section, key, None), f"{path}.{key}"
+        if value == {} and isinstance(child, Section):
+            continue  # a model section with nothing besides its preset's
+        info = fields.get(key)
+        lines += _comment(info.description if info else None, indent)
+        if where in DEFAULT_OVERRIDES:
+            lines += _comment(f"params.yaml overrides this: {DEFAULT_OVERRIDES[where]}", indent)
+        if isinstance(value, dict) and value and isinstance(child, Section):
+            lines += [f"{indent}{key}:", *_render(child, value, indent + "  ", where)]
+        elif isinstance(value, dict) and value:
+            block = yaml.safe_dump(value, default_flow_style=None, width=110, sort_keys=False).rstrip("\n")
+            lines += [f"{indent}{key}:", *(f"{indent}  {line}" for line in block.splitlines())]
+        else:
+            lines.append(f"{indent}{key}: {_yaml_value(value)}")
+    return lines
+
+
+def dump_defaults(params: Params | None = None) -> str:
+    """The models' defaults (or `params`) as a params file in params.yaml's section order, every key preceded by its
+    field's documentation as a comment (`lap config dump`); loading it gives the same Params."""
+    params = params if params is not None else Params()
+    lines = ["# The models' defaults (lap/config.py and the section modules it imports): `lap config dump`."]
+    for name, data in params.model_dump(mode="json").items():
+        lines += ["", *_comment(Params.model_fields[name].description, "")]
+        if name in DEFAULT_OVERRIDES:
+            lines += _comment(f"params.yaml overrides this: {DEFAULT_OVERRIDES[name]}", "")
+        if isinstance(data, dict) and data:
+            lines += [f"{name}:", *_render(getattr(params, name), data, "  ", name)]
+        else:
+            lines.append(f"{name}: {_yaml_value(data)}")
+    return "\n".join(lines) + "\n"

@@ -14,7 +14,8 @@ from pydantic import BaseModel, ConfigDict
 class Section(BaseModel):
     """Base for every config section: frozen, keyword-only, unknown keys rejected."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
+    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=(), use_attribute_docstrings=True)
+    # use_attribute_docstrings: each field's docstring is its description (`lap config dump` writes it as a comment)
 
 
 class ConfigError(ValueError):

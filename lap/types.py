@@ -48,7 +48,8 @@ class Episode:
     # dataset records its controller's absolute targets, the flow chunks describe them (lap.language_action.
     # action_chunk); the language-actions and the state always describe the measured pose.
     delta_actions: np.ndarray | None = None  # float64 [T, 6]  the dataset's own per-step delta action (LIBERO's
-    # OSC deltas), read where `language_action.convention: reference` chunks them (lap.language_action.reference)
+    # OSC deltas), read where `language_action.convention: reference` chunks them
+    # (lap.language_action.reference_convention)
 
     def __len__(self) -> int:
         return int(self.ee_pos.shape[0])

@@ -40,6 +40,7 @@ from lap.config import EvaluateConfig, LanguageActionConfig, Params
 from lap.data.shard_files import load_manifest
 from lap.eval import analyses as an
 from lap.eval.closed_loop import ClosedLoopResult, PolicySource, TrialBlock, plan_blocks, run_blocks, summarize
+from lap.eval.mlflow_log import EvalRuns
 from lap.eval.offline import (
     OfflineResult,
     evaluate_constant_chunk,
@@ -61,7 +62,6 @@ from lap.eval.runs import (
 )
 from lap.eval.seeds import seed_analysis
 from lap.eval.stages import stage_seconds
-from lap.eval.tracking import EvalRuns
 from lap.tasks import task_runtime
 from pipelines._stage import entry_point, stage_params, stage_parser
 

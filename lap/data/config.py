@@ -25,6 +25,35 @@ class FetchSource(Section):
     """Extra fsspec filesystem arguments, e.g. {token: anon} for a public GCS bucket."""
 
 
+FULL_OXE_GCS = {
+    "bc_z": "0.1.0",
+    "fractal20220817_data": "0.1.0",
+    "taco_play": "0.1.0",
+    "jaco_play": "0.1.0",
+    "furniture_bench_dataset_converted_externally_to_rlds": "0.1.0",
+    "utaustin_mutex": "0.1.0",
+    "berkeley_fanuc_manipulation": "0.1.0",
+    "fmb": "0.0.1",
+    "berkeley_autolab_ur5": "0.1.0",
+    "austin_buds_dataset_converted_externally_to_rlds": "0.1.0",
+    "austin_sailor_dataset_converted_externally_to_rlds": "0.1.0",
+    "austin_sirius_dataset_converted_externally_to_rlds": "0.1.0",
+    "viola": "0.1.0",
+    "droid": "1.0.1",
+}
+"""The full-oxe mixture's public RLDS copies on GCS, name -> version (bridge_v2_oxe and molmoact_dataset are not
+there: add your copy to fetch.sources)."""
+
+
+def _source_sets() -> dict[str, tuple[FetchSource, ...]]:
+    gcs = "gs://gresearch/robotics"
+    anon = {"token": "anon"}
+    oxe = tuple(
+        FetchSource(name=n, url=f"{gcs}/{n}/{v}", entry=n, storage_options=anon) for n, v in FULL_OXE_GCS.items()
+    )
+    return {"full-oxe": oxe}
+
+
 class FetchConfig(Section):
     data_dir: str = "data/raw"
     """Each source is mirrored into data_dir/<name>."""
@@ -34,8 +63,9 @@ class FetchConfig(Section):
     """What to mirror. Empty by default: the embedded default trains on the simulator's data."""
     source_set: str | None = None
     """Also mirror the named entry of `source_sets` (the full-oxe profile sets it to full-oxe)."""
-    source_sets: dict[str, tuple[FetchSource, ...]] = {}
-    """Named lists of sources, selectable with one scalar (`dvc exp run -S fetch.source_set=NAME`)."""
+    source_sets: dict[str, tuple[FetchSource, ...]] = Field(default_factory=_source_sets)
+    """Named lists of sources, selectable with one scalar (`dvc exp run -S fetch.source_set=NAME`); full-oxe: the
+    public GCS copies of the full-oxe mixture (FULL_OXE_GCS)."""
     chunk_mb: float = Field(8.0, gt=0)
     """Read/write block size of a transfer."""
     retries: int = Field(3, ge=0)
@@ -93,8 +123,38 @@ class SourceConfig(Section):
         return values
 
 
-def _sim_mixture() -> dict[str, tuple[SourceConfig, ...]]:
-    return {"sim": (SourceConfig(name="sim", path="data/sim", entry="sim"),)}
+FULL_OXE_WEIGHTS = {
+    "bc_z": 0.05,
+    "fractal20220817_data": 1.0,
+    "bridge_v2_oxe": 1.0,
+    "taco_play": 2.0,
+    "jaco_play": 1.0,
+    "furniture_bench_dataset_converted_externally_to_rlds": 0.05,
+    "utaustin_mutex": 1.0,
+    "berkeley_fanuc_manipulation": 2.0,
+    "fmb": 0.05,
+    "berkeley_autolab_ur5": 1.0,
+    "austin_buds_dataset_converted_externally_to_rlds": 1.0,
+    "austin_sailor_dataset_converted_externally_to_rlds": 1.0,
+    "austin_sirius_dataset_converted_externally_to_rlds": 1.0,
+    "viola": 1.0,
+    "droid": 2.0,
+    "molmoact_dataset": 1.0,
+}
+"""The paper's mixture (the reference's oxe_magic_soup), source -> weight; each is read from data/raw/<source>
+with the built-in entry of its name."""
+
+
+def _mixtures() -> dict[str, tuple[SourceConfig, ...]]:
+    def source(name: str, path: str, entry: str) -> SourceConfig:
+        return SourceConfig(name=name, path=path, entry=entry)
+
+    oxe = tuple(SourceConfig(name=n, path=f"data/raw/{n}", entry=n, weight=w) for n, w in FULL_OXE_WEIGHTS.items())
+    return {
+        "sim": (source("sim", "data/sim", "sim"),),
+        "sim-tasks": tuple(source(f"sim_{task}", f"data/sim/*__{task}", "sim") for task in ("lift", "stack")),
+        "full-oxe": oxe,
+    }
 
 
 class DataConfig(Section):
@@ -102,8 +162,10 @@ class DataConfig(Section):
 
     mixture: str = "sim"
     """Which entry of `mixtures` is used."""
-    mixtures: dict[str, tuple[SourceConfig, ...]] = Field(default_factory=_sim_mixture)
-    """Named mixtures: lists of sources with weights (sim: the simulator's arms; full-oxe: the paper's table)."""
+    mixtures: dict[str, tuple[SourceConfig, ...]] = Field(default_factory=_mixtures)
+    """Named mixtures: lists of sources with weights (sim: the simulator's arms, the held-out ones going to the eval
+    shards; sim-tasks: the same arms with one source per task, lift and stack, for an equal share of each with
+    balance_weights false; full-oxe: the paper's table, FULL_OXE_WEIGHTS)."""
     entries: dict[str, DatasetEntry] = {}
     """Your own standardization entries by name (schema: lap/data/entry.py, guide: docs/your-data.md), besides the
     built-in ones; `lap inspect DIR --suggest` proposes one. A name may not shadow a built-in entry."""
@@ -113,9 +175,10 @@ class DataConfig(Section):
     """Steps H of the flow-matching action chunk (reference: 16); the stats are taken over these chunks."""
     held_out_embodiments: tuple[str, ...] = ()
     """Embodiments written only to evaluation shards, besides episodes flagged `held_out` in meta/lap.json."""
-    val_fraction: float = Field(0.025, ge=0, lt=1)
-    """Fraction of the non-held-out episodes, chosen by a hash of the episode id, that form the validation split."""
-    val_episodes: int = Field(0, ge=0)
+    val_fraction: float = Field(0.0, ge=0, lt=1)
+    """Fraction of the non-held-out episodes, chosen by a hash of the episode id, that form the validation split
+    (RLDS sources: the only rule)."""
+    val_episodes: int = Field(5, ge=0)
     """Besides val_fraction: the episodes of each LeRobot dataset (one arm and task of the simulator) with the
     smallest split hash form the validation split, this many per dataset, so the offline metrics of every arm
     rest on whole episodes (their intervals resample episodes). RLDS sources use val_fraction only."""

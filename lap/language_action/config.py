@@ -34,7 +34,7 @@ class LanguageActionConfig(Section):
     prompt_state: bool = True
     """State tokens in the robot-sample prompt (reference: yes). false: "Task: ...; Answer: " at training (the
     loader drops them from the rows' prompts), evaluation and serving, so the policy must find the object in
-    the images rather than follow its own arm (docs/results.md measures both). VQA prompts keep theirs."""
+    the images rather than follow its own arm (docs/experiments.md measures both). VQA prompts keep theirs."""
     default_alignment: Literal["flip_x", "identity"] = "flip_x"
     """End-effector alignment A when an embodiment declares none (flip_x = 180 degrees about x)."""
     convention: Literal["exact", "reference"] = "exact"

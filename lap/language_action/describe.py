@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from lap.language_action import reference
+from lap.language_action import reference_convention
 from lap.language_action.config import LanguageActionConfig
 from lap.language_action.geometry import (
     FLIP_X,
@@ -164,12 +164,14 @@ def describe_track(
     """The language-action of every window of the track (one per step).
 
     `dataset` names the table entry whose frame rules apply: under cfg.convention "reference" its flips and
-    permutations (lap.language_action.reference), under "exact" its alignment (`alignment`, unless the file
+    permutations (lap.language_action.reference_convention), under "exact" its alignment (`alignment`, unless the file
     gives one)."""
     cfg = cfg or LanguageActionConfig()
     check_frame(frame)
     if cfg.convention == "reference":
-        motion = reference.window_motion(track.ee_pos, track.ee_rot, track.gripper, num_steps, frame, dataset or "")
+        motion = reference_convention.window_motion(
+            track.ee_pos, track.ee_rot, track.gripper, num_steps, frame, dataset or ""
+        )
         return motion_to_text(motion, cfg)
     given = track.alignment if track.alignment is not None else alignment
     A = resolve_alignment(given, cfg) if frame == "end_effector" else None

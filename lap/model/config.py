@@ -274,7 +274,7 @@ def tiny() -> ModelConfig:
     return ModelConfig(
         family="gemma",
         vocab_size=2048,
-        max_token_len=128,  # digit-split state tokens take 40: 96 cut 9% of the simulator's rows
+        max_token_len=128,  # room for 40 digit-split state tokens beside the prompt (docs/experiments.md)
         vlm=DecoderConfig(width=64, depth=2, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=16),
         expert=DecoderConfig(width=32, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16),
         vision=CPU_VISION,

@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from lap.sections import FieldError, Section
-from lap.sim.embodiments import EMBODIMENTS
+from lap.sim.embodiments import EMBODIMENTS, HELD_OUT_ARMS, TRAINING_ARMS
 from lap.sim.tasks import TASKS
 
 
@@ -31,8 +31,8 @@ class ClosedLoopConfig(Section):
     num_trials: int = Field(20, gt=0)
     """Seeded trials per (embodiment, task)."""
     actions_per_query: int = Field(4, gt=0)
-    """Actions of each predicted chunk executed before the policy is queried again (reference: 8 of 16; 4 doubles
-    the tiny LAP's success on the seen arm, docs/results.md)."""
+    """Actions of each predicted chunk executed before the policy is queried again (reference: 8 of 16; fewer
+    re-plan more often: docs/experiments.md, "Actions executed per query")."""
     time_limit_s: float | None = Field(None, gt=0)
     """Simulated seconds before a trial counts as failed. None: the task's own (lift 10, stack and pick_place 16)."""
     seed: int = Field(1000, ge=0)
@@ -63,16 +63,16 @@ class DemoNoiseConfig(Section):
 class SimConfig(Section):
     out_dir: str = "data/sim"
     """One LeRobot v3.0 dataset per (embodiment, task), <out_dir>/<embodiment>__<task>/, and manifest.json."""
-    training_embodiments: tuple[str, ...] = ("panda", "sawyer", "iiwa")
+    training_embodiments: tuple[str, ...] = TRAINING_ARMS
     """Arms whose demonstrations are training data (lap/sim/embodiments.py)."""
-    held_out_embodiments: tuple[str, ...] = ("ur5e", "kinova3", "custom_panda")
+    held_out_embodiments: tuple[str, ...] = HELD_OUT_ARMS
     """Arms recorded as held out (meta/lap.json held_out: true): evaluation and fine-tuning data only."""
-    tasks: tuple[str, ...] = ("lift", "stack", "pick_place")
-    """Tasks recorded on every arm (lap/sim/tasks.py)."""
-    training_episodes: int = Field(6, ge=0)
-    """Successful demonstrations per (training arm, task)."""
-    held_out_episodes: int = Field(2, ge=0)
-    """Successful demonstrations per (held-out arm, task)."""
+    tasks: tuple[str, ...] = ("lift",)
+    """Tasks recorded on every arm (lap/sim/tasks.py; stack and pick_place besides)."""
+    training_episodes: int = Field(65, ge=0)
+    """Successful demonstrations per (training arm, task): 60 to train on, data.val_episodes (5) to validate."""
+    held_out_episodes: int = Field(10, ge=0)
+    """Successful demonstrations per (held-out arm, task): the eval shards and the fine-tuning data."""
     image_size: int = Field(64, ge=8)
     """Camera images are image_size x image_size (64: the CPU presets)."""
     fps: int = Field(10, gt=0)

@@ -232,8 +232,10 @@ EMBODIMENTS: dict[str, Embodiment] = {e.name: e for e in _ENTRIES}
 """Every embodiment by name."""
 TRAINING_ARMS = ("panda", "sawyer", "iiwa")
 """The arms the default dataset trains on."""
-HELD_OUT_ARMS = ("ur5e", "kinova3", "custom_panda")
-"""The arms it holds out (zero-shot evaluation); jaco and xarm7 are available besides."""
+HELD_OUT_ARMS = ("ur5e", "kinova3")
+"""The arms it holds out (zero-shot evaluation, fine-tuning); custom_panda, jaco and xarm7 are available besides
+(the study profile holds out all five). The default of sim.held_out_embodiments and of the evaluation's
+unseen_embodiments."""
 
 
 def get_embodiment(name: str) -> Embodiment:

@@ -45,9 +45,9 @@ LIFT = Task(
         "lift up the red block",
     ),
     time_limit_s=10.0,
-    # +-6.5 cm x +-8 cm and +-20 degrees: a blind expert (planning for the centre) lifts ~12% of the cubes
-    # (3/30 Panda, 4/30 UR5e, 4/30 Kinova3; at +-5 x +-6 cm the held-out arms' wider grippers took 9/30), so
-    # the task needs vision on every arm, and a tiny CPU model learns it in minutes (docs/results.md).
+    # +-6.5 cm x +-8 cm and +-20 degrees: wide enough that a blind expert (planning for the centre) seldom lifts
+    # the cube, on the training arms and on the held-out arms' wider grippers alike, so the task needs vision on
+    # every arm, yet a tiny CPU model learns it in minutes (docs/experiments.md "Does the task need vision?").
     cube=Placement(x=(-0.065, 0.065), y=(-0.08, 0.08), yaw=(-0.35, 0.35)),
     target=None,
 )

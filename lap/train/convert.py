@@ -28,7 +28,7 @@ from safetensors.torch import save_file
 
 from lap.config import LanguageActionConfig, LoaderConfig, ModelConfig, TrackingConfig, TrainConfig
 from lap.language_action import NormStats
-from lap.model import reference
+from lap.model import openpi_weights
 from lap.train import checkpoint
 from lap.train.job import TrainJob
 
@@ -76,9 +76,9 @@ def find_tokenizer(src: Path, tokenizer: Path | None) -> Path:
     )
 
 
-def model_config(shapes: dict[reference.LeafPath, tuple[int, ...]], asset: str, **overrides: Any) -> ModelConfig:
+def model_config(shapes: dict[openpi_weights.LeafPath, tuple[int, ...]], asset: str, **overrides: Any) -> ModelConfig:
     fields = {**DEFAULTS, **ASSET_DEFAULTS.get(asset, {}), **{k: v for k, v in overrides.items() if v is not None}}
-    return reference.infer_config(shapes, **fields)
+    return openpi_weights.infer_config(shapes, **fields)
 
 
 def convert(
@@ -103,11 +103,11 @@ def convert(
         raise ValueError(f"{dst}: exists and is not empty (pass --overwrite to replace it)")
     asset_dir = find_asset(src, asset)
     sp_file = find_tokenizer(src, Path(tokenizer) if tokenizer else None)
-    shapes = reference.read_shapes(params_dir)
+    shapes = openpi_weights.read_shapes(params_dir)
     cfg = model_config(shapes, asset_dir.name, action_horizon=action_horizon, max_token_len=max_token_len)
     expected = {k: v.shape for k, v in build_model(cfg, device="meta").state_dict().items()}
-    leaves = {path: reference.to_tensor(array) for path, array in reference.read_params(params_dir)}
-    state = reference.convert_leaves(leaves, cfg, expected)
+    leaves = {path: openpi_weights.to_tensor(array) for path, array in openpi_weights.read_params(params_dir)}
+    state = openpi_weights.convert_leaves(leaves, cfg, expected)
     del leaves
     sp = SentencePieceTokenizer(sp_file, vocab_size=None, num_reserved=0)
     if sp.vocab_size != cfg.vocab_size:

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from lap.model.vla import LapModel, build_model
 from lap.model.weights import load_vlm_weights
 from lap.tracking import Tracker
-from lap.train import checkpoint, data, parallel, step, validation
+from lap.train import checkpoint, inputs, parallel, step, validation
 from lap.train.checkpoint import TrainerState
 from lap.train.job import TrainJob
 from lap.train.metrics import Meter
@@ -51,10 +51,10 @@ class Run:
 def train(job: TrainJob, runtime: parallel.Runtime, session: Session) -> TrainerState:
     """Train until job.train.num_steps optimizer steps; returns the final state (with the last metrics)."""
     threads = parallel.set_threads(job.train.num_threads, runtime)
-    assets = data.load_assets(job)
+    assets = inputs.load_assets(job)
     run = build_run(job, assets, runtime)
     state = resume(session, run, runtime)
-    batches = data.TrainBatches(job, assets, runtime, state.data_position)
+    batches = inputs.TrainBatches(job, assets, runtime, state.data_position)
     log.info(
         "%s %s: %d params, rank %d/%d (%s, %d threads), %d micro-batches/step, from step %d to %d",
         job.stage, job.method, run.model.num_parameters(), runtime.rank, runtime.world_size,
@@ -80,7 +80,7 @@ def train(job: TrainJob, runtime: parallel.Runtime, session: Session) -> Trainer
     return state
 
 
-def build_run(job: TrainJob, assets: data.Assets, runtime: parallel.Runtime) -> Run:
+def build_run(job: TrainJob, assets: inputs.Assets, runtime: parallel.Runtime) -> Run:
     """Same initial weights on every rank (seeded), then wrapped; the optimizer sees the wrapped parameters."""
     torch.manual_seed(job.train.seed)
     model = build_model(job.model, device="cpu", tokenizer=assets.tokenizer)
@@ -110,10 +110,10 @@ def after_step(
     run: Run,
     state: TrainerState,
     meter: Meter,
-    batches: data.TrainBatches,
+    batches: inputs.TrainBatches,
     tracker: Tracker,
     session: Session,
-    assets: data.Assets,
+    assets: inputs.Assets,
     runtime: parallel.Runtime,
 ) -> None:
     """Log every log_every steps, validate every val_every, checkpoint every checkpoint_every, all at the end."""
@@ -128,7 +128,7 @@ def after_step(
     if cfg.val_every and (state.step % cfg.val_every == 0 or final):
         metrics = validation.validate(
             run.module,
-            {s: _split_batches(job, assets, s, runtime) for s in data.validation_splits(job, assets.manifest)},
+            {s: _split_batches(job, assets, s, runtime) for s in inputs.validation_splits(job, assets.manifest)},
             num_batches=cfg.val_batches, sample_steps=cfg.val_sample_steps, seed=cfg.seed, runtime=runtime,
         )  # fmt: skip
         state.metrics |= metrics
@@ -141,7 +141,7 @@ def after_step(
 
 
 def save_checkpoint(
-    job: TrainJob, run: Run, state: TrainerState, session: Session, assets: data.Assets, runtime: parallel.Runtime
+    job: TrainJob, run: Run, state: TrainerState, session: Session, assets: inputs.Assets, runtime: parallel.Runtime
 ) -> None:
     state.scheduler = run.scheduler.state_dict()
     state.strategy = parallel.strategy(job.train.parallel, runtime)
@@ -154,8 +154,8 @@ def save_checkpoint(
         session.publish(directory, state.step, state.metrics)
 
 
-def _split_batches(job: TrainJob, assets: data.Assets, split: str, runtime: parallel.Runtime):  # noqa: ANN202
-    return lambda: data.validation_loader(job, assets, split, runtime)
+def _split_batches(job: TrainJob, assets: inputs.Assets, split: str, runtime: parallel.Runtime):  # noqa: ANN202
+    return lambda: inputs.validation_loader(job, assets, split, runtime)
 
 
 def _inject_fault(job: TrainJob, step_done: int, runtime: parallel.Runtime) -> None:

@@ -511,7 +511,7 @@ H100_80GB_BYTES = 81_559 * 2**20
 
 
 def accumulation(global_batch: int | None, micro_batch: int, world_size: int) -> int:
-    """Micro-batches per optimizer step on each rank (lap.train.data.accumulation's rule)."""
+    """Micro-batches per optimizer step on each rank (lap.train.inputs.accumulation's rule)."""
     if global_batch is None:
         return 1
     if global_batch % (micro_batch * world_size):

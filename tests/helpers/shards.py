@@ -59,6 +59,7 @@ def configs(root: Path, out: Path, **shards: object) -> tuple[DataConfig, StatsC
         balance_weights=False,
         block_episodes=3,
         val_fraction=0.15,
+        val_episodes=0,  # the hash split only (params.yaml's 5 per dataset would take most of these small ones)
         skip_invalid=True,  # source c has one invalid episode: counted as skipped, within max_skip_fraction
         max_skip_fraction=0.25,
     )

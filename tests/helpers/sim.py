@@ -30,6 +30,7 @@ def build_sim_shards(
             mixture="sim",
             mixtures={"sim": [{"name": "sim", "path": str(root / "sim"), "entry": "sim"}]},
             val_fraction=val_fraction,
+            val_episodes=0,  # the hash fraction only: params.yaml's 5 per arm would take every one of these few
         ),
         stats=StatsConfig(out_dir=str(root / "stats"), executor="local", progress=False),
         shards=ShardsConfig(

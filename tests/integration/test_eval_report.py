@@ -21,10 +21,10 @@ from lap.eval import analyses as an
 from lap.eval import browser
 from lap.eval.closed_loop import ClosedLoopResult, TaskSuccess, pooled_estimate
 from lap.eval.intervals import clopper_pearson, estimate_success, randomization
+from lap.eval.mlflow_log import EvalRuns
 from lap.eval.offline import GroupResult, OfflineResult, RowValues, offline_intervals
 from lap.eval.report import ANALYSES_FILE, EVALUATION_FILE, METHOD_ROLE
 from lap.eval.runs import CheckpointRef, evaluation_record
-from lap.eval.tracking import EvalRuns
 from pipelines import report as report_stage
 
 METHODS = ("lap", "pi05_fast", "pi0")

@@ -186,7 +186,8 @@ def test_trial_blocks_give_the_same_outcomes_in_process_and_as_ray_tasks():
 
 
 def test_a_trial_seed_left_out_is_the_first_of_the_roles_range():
-    assert EvaluateConfig.model_validate({"closed_loop": {"trials": {"num_trials": 2}}}).trial_seeds == (
+    two = {"closed_loop": {"trials": {"num_trials": 2}}, "finetune_trials": None}  # no fine-tuning trials of 20
+    assert EvaluateConfig.model_validate(two).trial_seeds == (
         100_000,
         100_001,
     )

@@ -10,8 +10,8 @@ import pytest
 from mlflow import MlflowClient
 
 from lap.config import TrackingConfig, dump_params
+from lap.eval.mlflow_log import EvalRuns
 from lap.eval.runs import CheckpointRef
-from lap.eval.tracking import EvalRuns
 from lap.tracking import PARENT_TAG
 from pipelines import sweep
 from tests.helpers.train import make_params

@@ -101,11 +101,13 @@ def test_cli_dataset_rules_follow_the_params_convention(repo_root, tmp_path):
     assert ref.stdout.splitlines()[0].endswith("convention reference, dataset jaco_play")
     assert ref.stdout.splitlines()[1:] != exact.stdout.splitlines()[1:]
     from lap.language_action import describe as ds
-    from lap.language_action import motion_to_text, reference
+    from lap.language_action import motion_to_text, reference_convention
 
     track, cfg = ds.example_track(), LanguageActionConfig(convention="reference")
-    want = motion_to_text(reference.window_motion(track.ee_pos, track.ee_rot, track.gripper, 10, "end_effector",
-                                                  "jaco_play"), cfg)  # fmt: skip
+    motion = reference_convention.window_motion(
+        track.ee_pos, track.ee_rot, track.gripper, 10, "end_effector", "jaco_play"
+    )
+    want = motion_to_text(motion, cfg)
     assert [line[6:] for line in ref.stdout.splitlines()[1:]] == want
 
 

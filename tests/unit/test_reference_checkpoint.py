@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from lap.model import reference
+from lap.model import openpi_weights
 from lap.model.vla import build_model
 from lap.train import checkpoint
 from lap.train.convert import convert
@@ -88,27 +88,27 @@ def test_converted_checkpoint_carries_stats_tokenizer_and_provenance(converted: 
 
 def test_full_lap3b_leaf_table_maps_completely_onto_the_lap3b_preset() -> None:
     doc = json.loads((FIXTURES / "lap3b_leaves.json").read_text())
-    shapes = reference.leaf_table_shapes(doc)
-    cfg = reference.infer_config(shapes, action_horizon=16)
+    shapes = openpi_weights.leaf_table_shapes(doc)
+    cfg = openpi_weights.infer_config(shapes, action_horizon=16)
     assert cfg.preset == "lap-3b"
     model = build_model(cfg, device="meta")
     expected = {k: v.shape for k, v in model.state_dict().items()}
     leaves = {p: torch.empty(s, device="meta") for p, s in shapes.items()}
-    state = reference.convert_leaves(leaves, cfg, expected)
+    state = openpi_weights.convert_leaves(leaves, cfg, expected)
     assert set(state) == set(expected)
     assert sum(t.numel() for t in state.values()) == doc["num_parameters"] == model.num_parameters() == 3_353_382_647
 
 
 def test_unmapped_missing_and_mismatched_leaves_are_listed_together() -> None:
-    shapes = reference.leaf_table_shapes(json.loads((FIXTURES / "lap3b_leaves.json").read_text()))
-    cfg = reference.infer_config(shapes, action_horizon=16)
+    shapes = openpi_weights.leaf_table_shapes(json.loads((FIXTURES / "lap3b_leaves.json").read_text()))
+    cfg = openpi_weights.infer_config(shapes, action_horizon=16)
     expected = {k: v.shape for k, v in build_model(cfg, device="meta").state_dict().items()}
     leaves = {p: torch.empty(s, device="meta") for p, s in shapes.items()}
     del leaves[("time_mlp_out", "bias")]
     leaves[("PaliGemma", "llm", "extra", "w")] = torch.empty(3, device="meta")
     leaves[("action_out_proj", "kernel")] = torch.empty(1024, 8, device="meta")
     with pytest.raises(ValueError) as err:
-        reference.convert_leaves(leaves, cfg, expected)
+        openpi_weights.convert_leaves(leaves, cfg, expected)
     text = str(err.value)
     assert "1 unmapped leaves" in text and "PaliGemma/llm/extra/w" in text
     assert "1 missing leaves" in text and "time_mlp_out/bias" in text

@@ -40,7 +40,7 @@ def test_alignment_rule_by_hand():
 
 
 def test_catalog_records():
-    assert set(TRAINING_ARMS) | set(HELD_OUT_ARMS) | {"jaco", "xarm7"} == set(EMBODIMENTS)
+    assert set(TRAINING_ARMS) | set(HELD_OUT_ARMS) | {"custom_panda", "jaco", "xarm7"} == set(EMBODIMENTS)
     assert not set(TRAINING_ARMS) & set(HELD_OUT_ARMS)
     for e in EMBODIMENTS.values():
         A = validate_rotation(e.alignment_matrix, name=f"{e.name} alignment")
@@ -77,7 +77,7 @@ def test_config_rejects_unknown_names_and_overlap():
         validate_params({"sim": {"held_out_embodiments": ["panda"]}})
     with pytest.raises(ConfigError, match="fps must divide 500"):
         validate_params({"sim": {"fps": 30}})
-    assert validate_params({}).sim.closed_loop.actions_per_query == 4  # re-plan every 4 actions (docs/results.md)
+    assert validate_params({}).sim.closed_loop.actions_per_query == 4  # re-plan every 4 actions (docs/experiments.md)
 
 
 @pytest.mark.sim

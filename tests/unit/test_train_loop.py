@@ -15,7 +15,7 @@ from lap.data.shard_files import load_manifest
 from lap.data.shards.finetune import make_finetune_shards
 from lap.model import build_model
 from lap.train import checkpoint, driver, launcher, parallel
-from lap.train.data import load_assets, loader_config, make_collator
+from lap.train.inputs import load_assets, loader_config, make_collator
 from lap.train.session import LocalSession, checkpoint_name, complete_checkpoints
 from tests.helpers.train import make_job, make_params
 

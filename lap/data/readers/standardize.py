@@ -26,7 +26,7 @@ from lap.data.readers.kinematics import chain_for, model_positions
 from lap.data.readers.raw import RawEpisode
 from lap.data.readers.sources import EXCLUDED, SkipCounter, SkipPolicy, disjoint_ranges, iter_raw, slice_raw
 from lap.data.table import FROM_META, DatasetEntry, GripperSpec, PoseSpec, get_entry
-from lap.language_action import reference
+from lap.language_action import reference_convention
 from lap.language_action.geometry import (
     axis_angle_to_matrix,
     euler_to_matrix,
@@ -350,7 +350,7 @@ def standardize_episode(entry: DatasetEntry | str, raw: RawEpisode, *, with_imag
         raise EpisodeError(f"{_where(entry, raw)}: no instruction under {list(entry.instruction_keys)}")
     ee_pos, ee_rot = read_pose(entry, raw)
     target_pos, target_rot = read_pose(entry, raw, entry.target_pose) if entry.target_pose else (None, None)
-    own = reference.own_delta_actions(entry.name)  # LIBERO's per-step deltas, chunked by the reference convention
+    own = reference_convention.own_delta_actions(entry.name)  # LIBERO's per-step deltas, chunked by that convention
     delta_actions = _columns(entry, raw, *own) if own else None
     gripper = read_gripper(entry, raw, entry.gripper)
     state = read_gripper(entry, raw, entry.gripper_state) if entry.gripper_state else None

@@ -120,10 +120,10 @@ def list_mixture_blocks(cfg: DataConfig) -> list[Block]:
 def skip_policy(cfg: DataConfig, source: SourceConfig, convention: str = "exact") -> SkipPolicy:
     """convention "reference": entries the reference filters after windowing (DROID) keep their episodes whole
     with the kept steps marked (Episode.metadata["keep_steps"]), instead of being cut into the kept pieces."""
-    from lap.language_action import reference
+    from lap.language_action import reference_convention
 
     keep = load_keep_ranges(source.keep_ranges) if source.keep_ranges else None
-    after = convention == "reference" and reference.keep_ranges_after_windows(source.entry)
+    after = convention == "reference" and reference_convention.keep_ranges_after_windows(source.entry)
     return SkipPolicy(
         max_skip_fraction=cfg.max_skip_fraction,
         skip_invalid=cfg.skip_invalid,

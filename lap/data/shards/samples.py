@@ -36,7 +36,7 @@ from lap.language_action import (
     motion_to_text,
     normalize,
     prediction_offset_steps,
-    reference,
+    reference_convention,
     state10,
     state_tokens,
     vqa_question,
@@ -143,7 +143,7 @@ def episode_chunks(ep: Episode, horizon: int, convention: str = "exact") -> np.n
     chunks those (LIBERO: Episode.delta_actions, zero-padded)."""
     if convention == "reference":
         if ep.delta_actions is not None:
-            return reference.own_delta_chunk(ep.delta_actions, ep.gripper, horizon)
+            return reference_convention.own_delta_chunk(ep.delta_actions, ep.gripper, horizon)
         return action_chunk(ep.ee_pos, ep.ee_rot, ep.gripper, horizon)
     return action_chunk(ep.ee_pos, ep.ee_rot, ep.gripper, horizon, ep.target_pos, ep.target_rot)
 
@@ -169,7 +169,7 @@ def _instructions(ep: Episode, spec: SampleSpec, u_N: np.ndarray) -> list[str]:
 def episode_motions(ep: Episode, steps: int, frame: str, convention: str = "exact") -> np.ndarray:
     """[T, 7] language-action motions of every step over `steps`, in `frame`, by the convention's rules."""
     if convention == "reference":
-        return reference.window_motion(ep.ee_pos, ep.ee_rot, ep.gripper, steps, frame, ep.dataset)
+        return reference_convention.window_motion(ep.ee_pos, ep.ee_rot, ep.gripper, steps, frame, ep.dataset)
     return window_motion(ep.ee_pos, ep.ee_rot, ep.gripper, steps, frame, alignment=ep.alignment)
 
 
