@@ -23,10 +23,9 @@ stages:
       - lap/data/table.py
       - lap/data/video.py
       - lap/files.py
-      - lap/language_action/__init__.py
-      - lap/language_action/config.py
-      - lap/language_action/geometry.py
+      - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model/__init__.py
       - lap/model/config.py
       - lap/sections.py
@@ -34,6 +33,7 @@ stages:
       - lap/sim/config.py
       - lap/sim/embodiments.py
       - lap/sim/tasks.py
+      - lap/types.py
       - pipelines/__init__.py
       - pipelines/_stage.py
       - pipelines/fetch.py
@@ -70,6 +70,7 @@ stages:
       - lap/hashing.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model/__init__.py
       - lap/model/config.py
       - lap/sections.py
@@ -124,6 +125,7 @@ stages:
       - lap/hashing.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model/__init__.py
       - lap/model/config.py
       - lap/model/tokenizer.py
@@ -179,15 +181,15 @@ stages:
       - lap/data/writers/__init__.py
       - lap/data/writers/lerobot.py
       - lap/files.py
-      - lap/language_action/__init__.py
-      - lap/language_action/config.py
-      - lap/language_action/geometry.py
+      - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model/__init__.py
       - lap/model/config.py
       - lap/sections.py
       - lap/sim
       - lap/tasks.py
+      - lap/types.py
       - pipelines/__init__.py
       - pipelines/_stage.py
       - pipelines/sim.py
@@ -218,6 +220,7 @@ stages:
       - lap/files.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model
       - lap/sections.py
       - lap/sim/__init__.py
@@ -263,6 +266,7 @@ stages:
       - lap/files.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model
       - lap/sections.py
       - lap/sim/__init__.py
@@ -310,6 +314,7 @@ stages:
       - lap/files.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model
       - lap/sections.py
       - lap/sim/__init__.py
@@ -350,6 +355,7 @@ stages:
       - lap/hashing.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model
       - lap/sections.py
       - lap/sim/__init__.py
@@ -396,6 +402,7 @@ stages:
       - lap/files.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model
       - lap/sections.py
       - lap/serve
@@ -459,6 +466,7 @@ stages:
       - lap/files.py
       - lap/language_action
       - lap/logs.py
+      - lap/methods
       - lap/model
       - lap/sections.py
       - lap/serve

@@ -47,11 +47,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from lap.config import DataConfig, LanguageActionConfig, LoaderConfig, ShardsConfig, SourceConfig, StatsConfig  # noqa: E402
-from lap.data.collate import Collator, target_format_for  # noqa: E402
+from lap.data.collate import Collator  # noqa: E402
 from lap.data.loader import ShardLoader  # noqa: E402
 from lap.data.rows import decode_jpeg  # noqa: E402
 from lap.data.shards.build import build_shards, load_manifest  # noqa: E402
 from lap.data.shards.stats import run_stats  # noqa: E402
+from lap.methods.registry import make_target_format  # noqa: E402
 from lap.model.config import tiny  # noqa: E402
 from lap.model.tokenizer import load_tokenizer, train_tokenizer  # noqa: E402
 from pipelines.sim import BlockJob, record_job  # noqa: E402
@@ -183,7 +184,10 @@ def loader_rate(shards: Path, workers: int, batch_size: int, augment: bool, epoc
     tokenizer = load_tokenizer(shards / "tokenizers" / "text")
     cfg = LoaderConfig(batch_size=batch_size, num_workers=workers)
     collator = Collator(
-        tokenizer, target_format_for("lap", shards), max_token_len=MAX_TOKEN_LEN, pad_multiple=cfg.pad_multiple
+        tokenizer,
+        make_target_format("lap", shards_dir=shards),
+        max_token_len=MAX_TOKEN_LEN,
+        pad_multiple=cfg.pad_multiple,
     )
     skip, samples, began, i = 2 * max(workers, 1), 0, None, -1
     total, elements = torch.zeros((), dtype=torch.float64), 0

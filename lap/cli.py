@@ -11,6 +11,7 @@ import click
 
 from lap import config as config_mod
 from lap.logs import setup_logging
+from lap.methods import registry as method_registry
 
 if TYPE_CHECKING:
     from lap.serve.sim import ServedChunkPolicy
@@ -241,7 +242,7 @@ def model_group() -> None:
 @click.argument("preset")
 @click.option(
     "--variant",
-    type=click.Choice(["lap", "pi05_fast", "pi0", "vla0", "lap_cotrain"]),
+    type=click.Choice(method_registry.names()),
     default=None,
     help="Variant to count (default: the preset's, lap).",
 )
@@ -308,7 +309,7 @@ def convert_cmd(
 
 @main.command("plan")
 @click.argument("presets", nargs=-1, required=True)
-@click.option("--variant", type=click.Choice(["lap", "pi05_fast", "pi0", "vla0", "lap_cotrain"]), default="lap",
+@click.option("--variant", type=click.Choice(method_registry.names()), default=method_registry.DEFAULT,
               show_default=True)  # fmt: skip
 @click.option("--strategy", type=click.Choice(["none", "ddp", "fsdp2"]), default="fsdp2", show_default=True)
 @click.option("--world-size", type=click.IntRange(min=1), default=8, show_default=True, help="Ranks (GPUs).")

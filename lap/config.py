@@ -30,6 +30,7 @@ from pydantic import (
     model_validator,
 )
 
+from lap import PROJECT_NAME
 from lap.data.config import (  # noqa: F401 (re-exported: params sections of lap.data)
     DataConfig,
     FetchConfig,
@@ -40,6 +41,7 @@ from lap.data.config import (  # noqa: F401 (re-exported: params sections of lap
     StatsConfig,
 )
 from lap.language_action.config import LanguageActionConfig
+from lap.methods import pi05_fast, registry
 from lap.model.config import (  # noqa: F401 (re-exported)
     DecoderConfig,
     ModelConfig,
@@ -68,7 +70,7 @@ class TrackingConfig(Section):
     """Tracking URI. None: $MLFLOW_TRACKING_URI, else the local SQLite store under store_dir."""
     store_dir: str = "mlflow"
     """Local store: mlflow.db and artifacts/ live here (relative paths are taken from the working directory)."""
-    experiment_prefix: str = Field("lap", min_length=1)
+    experiment_prefix: str = Field(PROJECT_NAME, min_length=1)
     """Experiments are `<prefix>-<stage>` (lap-pretrain, lap-finetune, ...), so LAP and baselines share one."""
     registered_model: str = Field("lap-policy", min_length=1)
     """Model registry name that carries the champion / challenger / previous-champion aliases."""
@@ -477,16 +479,16 @@ REFERENCE_VLA0_MAX_TOKEN_LEN = 390
 """The reference's vla0_replicated max_token_len (its 10 x 7 integers and prompt); language_action.convention
 reference requires it (Params._reference_vla0). Vla0Digits.REFERENCE_MAX_TOKEN_LEN is the same number (a test
 holds them equal)."""
-_REFERENCE_VLA0 = {"action_horizon": 10, "max_token_len": REFERENCE_VLA0_MAX_TOKEN_LEN, "language_loss_weight": 0.6}
-"""vla0_replicated's model keys: the reference convention's default, and the chunk it requires (horizon, length)."""
 
 
 def _pretrain_overrides() -> dict[str, dict[str, Any]]:
     # lambda 0.6 for the replicated baselines (the paper's appendix); LAP keeps model.language_loss_weight (0.8)
-    return {
-        "pi05_fast": {"language_loss_weight": 0.6},
-        "vla0": {"action_horizon": 4, "max_token_len": 256, "language_loss_weight": 0.6},
-    }
+    return registry.pretrain_overrides()
+
+
+def _reference_overrides() -> dict[str, dict[str, Any]]:
+    """Per method, the model keys language_action.convention reference requires (vla0_replicated's chunk)."""
+    return registry.reference_overrides()
 
 
 class PretrainConfig(TrainConfig):
@@ -517,13 +519,13 @@ class PretrainConfig(TrainConfig):
     """Worker group: 2 DDP ranks (more samples/s than one 2-thread rank: docs/experiments.md, "Throughput"), 1 CPU
     reserved each (the threads are num_threads; the driver keeps a budget); storage, retries, kept checkpoints."""
 
-    methods: tuple[ModelVariant, ...] = ("lap", "pi05_fast", "pi0", "vla0")
+    methods: tuple[ModelVariant, ...] = registry.COMPARED
     """Methods the pretrain stage trains (its DVC matrix): LAP and the three replicated baselines."""
     model_overrides: dict[str, dict[str, Any]] = Field(default_factory=_pretrain_overrides)
     """Per method, model keys that differ from the model section (pi05_fast and vla0: lambda 0.6 as the paper's
     replicated baselines; vla0: 4-step chunks (the actions closed loop executes per query), 256 text tokens: the
     reference's 10 steps make a longer sequence and slower steps)."""
-    scaling_method: ModelVariant = "lap"
+    scaling_method: ModelVariant = registry.DEFAULT
     """Method of the model-size study (the pretrain_scaling stage)."""
     scaling_presets: tuple[str, ...] = ()
     """Presets of the model-size study (its DVC matrix); the scaling-cpu profile sets scale-s, scale-m, scale-l."""
@@ -587,7 +589,7 @@ class FinetuneConfig(TrainConfig):
     ray: RayTrainConfig = RayTrainConfig(num_workers=2)
     """Worker group, storage, retries, kept checkpoints."""
 
-    methods: tuple[ModelVariant, ...] = ("lap",)
+    methods: tuple[ModelVariant, ...] = (registry.DEFAULT,)
     """Pre-trained methods fine-tuned (the finetune stage's DVC matrix)."""
     pretrained_dir: str = "outputs/pretrain"
     """Where the pretrain stage's manifests are (<method>-<preset>.json, naming the checkpoint)."""
@@ -615,7 +617,7 @@ class FinetuneConfig(TrainConfig):
 class SweepGridConfig(Section):
     """One grid: the cartesian product of its axes, each value a params override of the pretrain run."""
 
-    method: ModelVariant = "lap"
+    method: ModelVariant = registry.DEFAULT
     """Method every trial trains."""
     preset: str | None = None
     """Model preset of every trial. None: the model section's."""
@@ -634,12 +636,13 @@ class SweepGridConfig(Section):
 def _sweep_grids() -> dict[str, SweepGridConfig]:
     lr, batch = "pretrain.optim.lr", "pretrain.global_batch_size"
     weight, horizon = "model.language_loss_weight", "model.action_horizon"
+    fast = pi05_fast.METHOD.name
     return {
         "baseline": SweepGridConfig(axes={lr: (1e-3, 5e-4), batch: (8, 16)}),
-        "pi05_fast": SweepGridConfig(method="pi05_fast", axes={weight: (0.1, 0.4, 0.6, 0.8), horizon: (16,)}),
+        fast: SweepGridConfig(method=fast, axes={weight: (0.1, 0.4, 0.6, 0.8), horizon: (16,)}),
         "size": SweepGridConfig(axes={"model.preset": ("scale-s", "scale-m", "scale-l")}),
         "paper-baseline": SweepGridConfig(axes={lr: (1e-4, 5e-5), batch: (1024, 2048)}),
-        "paper-pi05_fast": SweepGridConfig(method="pi05_fast", axes={weight: (0.1, 0.4, 0.6, 0.8), horizon: (16, 32)}),
+        f"paper-{fast}": SweepGridConfig(method=fast, axes={weight: (0.1, 0.4, 0.6, 0.8), horizon: (16, 32)}),
     }
 
 
@@ -795,7 +798,7 @@ class EvaluateConfig(Section):
     """The pretrain stages' manifests (<method>-<preset>.json: MLflow run id, checkpoint)."""
     finetune_dir: str | None = "outputs/finetune"
     """The finetune stage's manifests (<method>-<embodiment>-<n>.json). None: no fine-tuning analyses."""
-    methods: tuple[ModelVariant, ...] = ("lap", "pi05_fast", "pi0", "vla0")
+    methods: tuple[ModelVariant, ...] = registry.COMPARED
     """Methods compared; each needs a pretrain manifest at `preset` (a missing one is an error)."""
     preset: str = "tiny"
     """Model preset of the compared checkpoints."""
@@ -1221,22 +1224,25 @@ class Params(Section):
         pretrain = raw.get("pretrain") or {}
         if not isinstance(pretrain, dict) or "model_overrides" in pretrain:
             return raw
-        overrides = {**_pretrain_overrides(), "vla0": dict(_REFERENCE_VLA0)}
+        overrides = {**_pretrain_overrides(), **_reference_overrides()}
         return {**raw, "pretrain": {**pretrain, "model_overrides": overrides}}
 
     @model_validator(mode="after")
     def _reference_vla0(self) -> Params:
         """language_action.convention reference trains VLA-0 as the reference does: 10-step chunks, 390 tokens."""
-        if self.language_action.convention != "reference" or "vla0" not in self.pretrain.methods:
+        if self.language_action.convention != "reference":
             return self
-        override = self.pretrain.model_overrides.get("vla0", {})
-        want = {key: _REFERENCE_VLA0[key] for key in ("action_horizon", "max_token_len")}
-        got = {key: override.get(key, getattr(self.model, key)) for key in want}
-        if got != want:
-            raise FieldError(
-                "pretrain.model_overrides.vla0",
-                f"language_action.convention reference trains VLA-0 with {want} (vla0_replicated), got {got}",
-            )
+        for name, reference in _reference_overrides().items():
+            if name not in self.pretrain.methods:
+                continue
+            override = self.pretrain.model_overrides.get(name, {})
+            want = {key: reference[key] for key in ("action_horizon", "max_token_len")}
+            got = {key: override.get(key, getattr(self.model, key)) for key in want}
+            if got != want:
+                raise FieldError(
+                    f"pretrain.model_overrides.{name}",
+                    f"language_action.convention reference trains VLA-0 with {want} (vla0_replicated), got {got}",
+                )
         return self
 
 

@@ -2,7 +2,7 @@
 
 `Collator`: JPEG decode to uint8 views [primary, wrist] (VQA: [frame t, frame t + 2.5 s]),
 tokens = BOS + prompt + target + EOS right-padded to max_token_len, target_mask on target + EOS. The
-target depends on the model family (lap.language_action.targets): LAP text, FAST ids mapped to
+target depends on the method (lap.methods.registry.make_target_format): LAP text, FAST ids mapped to
 vocab_size - 1 - 128 - id and followed by "|", VLA-0 digits, or none. ce_weight is 0 for idle samples
 (LAP and FAST targets; CE only, the flow loss still uses them) and without a target; flow_weight is
 0 for VQA samples. Sequences longer than max_token_len are cut at the end and counted, or rejected.
@@ -14,15 +14,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from lap.data.rows import decode_jpeg, row_to_sample
-from lap.language_action import FastTokens, LapText, NoTarget, TargetFormat, Vla0Digits, drop_state, state_tokens
-from lap.language_action.config import LanguageActionConfig
+from lap.language_action import TargetFormat, drop_state, state_tokens
+from lap.methods.lap import LapText
+from lap.methods.pi05_fast import FastTokens
 from lap.types import Batch, LASample, Tokenizer
 
 logger = logging.getLogger(__name__)
@@ -37,22 +37,6 @@ TARGET_CACHE_SIZE = 65536
 # --------------------------------------------------------------------------------------------------
 # Targets and tokenization
 # --------------------------------------------------------------------------------------------------
-
-
-def target_format_for(
-    variant: str, shards_dir: str | Path, lang: LanguageActionConfig | None = None, *, horizon: int = 10
-) -> TargetFormat:
-    """The VLM target of a model variant (ModelConfig.variant); FAST is loaded from the shards' tokenizers.
-    `horizon`: the steps of the chunk VLA-0 writes (its model's action_horizon)."""
-    if variant in ("lap", "lap_cotrain"):
-        return LapText(lang)
-    if variant == "pi05_fast":
-        return FastTokens.load(Path(shards_dir) / "tokenizers" / "fast")
-    if variant == "pi0":
-        return NoTarget()
-    if variant == "vla0":
-        return Vla0Digits(horizon=horizon, convention=lang.convention if lang is not None else "exact")
-    raise ValueError(f"variant: expected lap, lap_cotrain, pi05_fast, pi0 or vla0, got {variant!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,13 +37,15 @@ import torch
 from tqdm import tqdm
 
 from lap.config import LanguageActionConfig, OfflineEvalConfig
-from lap.data.collate import Collator, target_format_for
+from lap.data.collate import Collator
 from lap.data.rows import row_to_sample
 from lap.data.shard_files import iter_rows, load_manifest
 from lap.eval.intervals import BootstrapInterval, paired_episode_bootstrap
 from lap.eval.metrics import Sums, chunk_errors, decode_scores, physical_errors
-from lap.language_action import LapText, NormStats, motion_to_text, unnormalize
-from lap.language_action.targets import Vla0Digits
+from lap.language_action import NormStats, motion_to_text, unnormalize
+from lap.methods import registry as methods
+from lap.methods.lap import LapText
+from lap.methods.vla0 import Vla0Digits
 from lap.model.flow import sample_time
 from lap.model.losses import answer_rows
 from lap.types import ACTION_DIM, Batch, LASample, Tokenizer
@@ -64,7 +66,7 @@ class EvalPolicy(Protocol):
     model: Any  # lap.model.LapModel
     tokenizer: Tokenizer
     norm_stats: NormStats
-    fast_tokenizer: Any  # lap.language_action.FastTokens for pi05_fast, else None
+    fast_tokenizer: Any  # lap.methods.pi05_fast.FastTokens of a FAST-target method, else None
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -169,10 +171,12 @@ def read_split(shards_dir: str | Path, split: str, limit: int | None) -> tuple[l
 def make_collator(policy: EvalPolicy, shards_dir: str | Path, lang: LanguageActionConfig) -> Collator:
     """The training Collator of the checkpoint's variant (its own FAST tokenizer when it carries one)."""
     cfg = policy.model.config
-    fmt = policy.fast_tokenizer if cfg.variant == "pi05_fast" and policy.fast_tokenizer is not None else None
+    fmt = methods.make_target_format(
+        cfg.variant, shards_dir=shards_dir, lang=lang, horizon=cfg.action_horizon, fast=policy.fast_tokenizer
+    )
     return Collator(
         policy.tokenizer,
-        fmt or target_format_for(cfg.variant, shards_dir, lang, horizon=cfg.action_horizon),
+        fmt,
         max_token_len=cfg.max_token_len,
         action_horizon=cfg.action_horizon,
         state_bins=lang.state_bins,

@@ -56,14 +56,7 @@ from lap.language_action.stats import (
     normalize,
     unnormalize,
 )
-from lap.language_action.targets import (
-    FastTokens,
-    LapText,
-    NoTarget,
-    TargetFormat,
-    Vla0Digits,
-    make_target_format,
-)
+from lap.language_action.targets import TargetFormat
 from lap.language_action.text import (
     describe_motion,
     is_idle,
@@ -78,14 +71,10 @@ __all__ = [
     "FRAMES",
     "FRAME_PHRASES",
     "PREDICTION_SECONDS",
-    "FastTokens",
     "KeyStats",
-    "LapText",
-    "NoTarget",
     "NormStats",
     "RunningStats",
     "TargetFormat",
-    "Vla0Digits",
     "action_chunk",
     "axis_angle_to_matrix",
     "build_prompt",
@@ -99,7 +88,6 @@ __all__ = [
     "global_stats",
     "is_idle",
     "make_pose",
-    "make_target_format",
     "matmul33",
     "matrix_to_axis_angle",
     "matrix_to_euler",

@@ -12,10 +12,12 @@ width stay fixed, as in the paper's Gemma3 scaling study).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, model_serializer, model_validator
+from pydantic import AfterValidator, Field, model_serializer, model_validator
 
+from lap.methods import registry as methods
+from lap.methods.method import Method
 from lap.sections import FieldError, Section, deep_diff, deep_merge
 
 
@@ -88,7 +90,8 @@ class VisionConfig(_Stack):
         return (self.image_size // self.patch_size // self.pool) ** 2
 
 
-ModelVariant = Literal["lap", "pi05_fast", "pi0", "vla0", "lap_cotrain"]
+ModelVariant = Annotated[str, AfterValidator(methods.check_name)]
+"""A registered method's name (lap.methods.registry)."""
 
 
 class ModelConfig(Section):
@@ -102,9 +105,9 @@ class ModelConfig(Section):
 
     preset: str | None = None
     """Architecture preset this configuration starts from (lap/model/config.py)."""
-    variant: ModelVariant = "lap"
-    """lap: language-action CE + expert + KI; pi05_fast: FAST-token CE + expert + KI; pi0: expert only;
-    vla0: VLM only, digit targets decoded autoregressively; lap_cotrain: lap plus VQA samples."""
+    variant: ModelVariant = methods.DEFAULT
+    """The method (lap.methods): lap: language-action CE + expert + KI; pi05_fast: FAST-token CE + expert + KI;
+    pi0: expert only; vla0: VLM only, digit targets decoded autoregressively; lap_cotrain: lap plus VQA samples."""
     family: Literal["gemma", "gemma3"]
     """Block design: gemma (PaliGemma) or gemma3 (QK-norm, post-norms, local/global layers)."""
     vocab_size: int = Field(gt=0)
@@ -172,34 +175,40 @@ class ModelConfig(Section):
     @model_validator(mode="after")
     def _consistent(self) -> ModelConfig:
         vlm, exp = self.vlm, self.expert
-        if self.variant != "vla0":
+        if self.has_expert:
             if exp.depth != vlm.depth:
                 raise FieldError("expert.depth", f"expert.depth ({exp.depth}) must equal vlm.depth ({vlm.depth})")
             shared = ("num_heads", "num_kv_heads", "head_dim")
             if any(getattr(exp, k) != getattr(vlm, k) for k in shared):
                 raise FieldError("expert", f"expert and vlm must agree on {', '.join(shared)} to share one attention")
-        if self.variant == "pi0" and self.knowledge_insulation:
+        if self.has_expert and not self.has_ce and self.knowledge_insulation:
             raise FieldError(
-                "knowledge_insulation", "variant pi0 has no CE, so knowledge insulation would leave the VLM untrained"
+                "knowledge_insulation",
+                f"variant {self.variant} has no CE, so knowledge insulation would leave the VLM untrained",
             )
         return self
 
     @property
+    def method(self) -> Method:
+        """What the variant is (lap.methods.registry)."""
+        return methods.get(self.variant)
+
+    @property
     def has_expert(self) -> bool:
         """The variant trains a flow-matching action expert."""
-        return self.variant != "vla0"
+        return self.method.has_expert
 
     @property
     def has_ce(self) -> bool:
         """The variant supervises the VLM with cross-entropy on answer tokens."""
-        return self.variant != "pi0"
+        return self.method.has_ce
 
     @property
     def insulate(self) -> bool:
         """Knowledge insulation is on (resolved from the variant when unset)."""
         if not self.has_expert:
             return False
-        return self.variant != "pi0" if self.knowledge_insulation is None else self.knowledge_insulation
+        return self.method.insulate_by_default if self.knowledge_insulation is None else self.knowledge_insulation
 
 
 # -- presets -----------------------------------------------------------------------------------------------

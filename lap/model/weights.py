@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from lap.methods import vla0 as vlm_only
 from lap.model.config import DecoderConfig, ModelConfig, VisionConfig
 
 log = logging.getLogger(__name__)
@@ -195,7 +196,8 @@ def model_config_from_hf(
 
 def check_architecture(cfg: ModelConfig, directory: str | Path) -> None:
     """Raise, listing every difference, when config.json describes another VLM than `cfg`."""
-    want = model_config_from_hf(directory, expert=cfg.expert, variant="vla0")  # vla0: no expert/VLM agreement check
+    # A method without an expert (VLA-0): config.json describes no expert to hold to the VLM's attention shape.
+    want = model_config_from_hf(directory, expert=cfg.expert, variant=vlm_only.METHOD.name)
     fields = ("family", "vocab_size", "vlm", "vision", "global_every", "rope_base", "rope_local_base", "rope_scale")
     diffs = [
         f"{k}: checkpoint {getattr(want, k)!r}, model {getattr(cfg, k)!r}"

@@ -12,7 +12,6 @@ Legend: B batch (concurrent requests), A action horizon, D action dim (7).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import logging
 import time
@@ -23,13 +22,12 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from lap import PROJECT_NAME
 from lap.config import LanguageActionConfig, SafetyConfig, ServeConfig
 from lap.data.collate import Collator
 from lap.data.rows import encode_jpeg, resize_with_pad
 from lap.language_action import (
-    LapText,
     NormStats,
-    NoTarget,
     build_prompt,
     ee_to_base,
     euler_to_matrix,
@@ -39,7 +37,9 @@ from lap.language_action import (
     state_tokens,
     unnormalize,
 )
-from lap.language_action.targets import Vla0Digits
+from lap.methods import registry as methods
+from lap.methods.lap import LapText
+from lap.methods.pi0 import NoTarget
 from lap.serve.protocol import PROTOCOL_VERSION, RequestError, ServeError
 from lap.serve.request import Query, example_request, parse_request
 from lap.serve.safety import apply_safety, apply_safety_per_step
@@ -49,8 +49,6 @@ log = logging.getLogger(__name__)
 
 IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb")
 """The camera slots the metadata advertises (openpi / LAP names)."""
-TEXT_VARIANTS = ("lap", "lap_cotrain")
-"""Variants whose decoded answer is a language-action text."""
 
 
 @runtime_checkable
@@ -150,10 +148,12 @@ class LapPolicy:
         if action_chunk not in ("cumulative", "per_step_delta"):
             raise ValueError(f"action_chunk: expected 'cumulative' or 'per_step_delta', got {action_chunk!r}")
         self.action_chunk = action_chunk
-        if not mc.has_expert and mc.variant != "vla0":
+        self.method = methods.get(mc.variant)
+        if not self.method.has_expert and self.method.answer_chunks is None:
             raise ValueError(f"variant {mc.variant!r} has no action expert and no action text to serve")
-        if cfg.decode_text and mc.variant not in TEXT_VARIANTS:
-            raise ValueError(f"serve.decode_text needs a language-action variant {TEXT_VARIANTS}, got {mc.variant!r}")
+        if cfg.decode_text and not self.method.decodes_language_action:
+            text_variants = methods.with_answer_text()
+            raise ValueError(f"serve.decode_text needs a language-action variant {text_variants}, got {mc.variant!r}")
         for key, dim in (("state", STATE_DIM), ("actions", ACTION_DIM)):
             if norm_stats[key].dim != dim:
                 raise ValueError(f"norm stats {key!r}: expected {dim} dims, got {norm_stats[key].dim}")
@@ -171,10 +171,11 @@ class LapPolicy:
             pad_multiple=None if cfg.compile else 16,  # a compiled server keeps one text length (no recompiles)
         )
         self.text_format = LapText(self.lang)
-        # VLA-0 has no expert: its chunk is the greedy answer, H x 7 integers, decoded (Vla0Digits).
-        vla0 = mc.variant == "vla0"
-        self.vla0 = (
-            Vla0Digits(horizon=mc.action_horizon, dim=mc.action_dim, convention=self.lang.convention) if vla0 else None
+        # A method without flow sampling (VLA-0) answers with its chunk: the greedy answer, decoded by its format.
+        self.answer_format = (
+            None
+            if self.method.answer_chunks is None
+            else methods.make_target_format(mc.variant, lang=self.lang, horizon=mc.action_horizon, dim=mc.action_dim)
         )
         self._noise_gen = torch.Generator().manual_seed(cfg.seed)
 
@@ -214,7 +215,7 @@ class LapPolicy:
     def metadata(self) -> dict[str, Any]:
         mc = self.model.config
         return {
-            "server": "lap",
+            "server": PROJECT_NAME,
             "protocol_version": PROTOCOL_VERSION,
             "preset": mc.preset,
             "variant": mc.variant,
@@ -242,8 +243,8 @@ class LapPolicy:
         """The request as the LASample a shard row of this observation would be (no target)."""
         size, quality = self.model.config.vision.image_size, self.cfg.jpeg_quality
         state_n = normalize(q.state, self.norm["state"])
-        if self.vla0 is not None:
-            prompt = self.vla0.prompt(q.prompt)  # its training prompt: no state tokens, no frame
+        if self.answer_format is not None:
+            prompt = self.answer_format.prompt(q.prompt)  # its training prompt (VLA-0: no state tokens, no frame)
         else:
             tokens = state_tokens(state_n, self.lang.state_bins) if self.lang.prompt_state else None
             prompt = build_prompt(q.prompt, q.frame, tokens, convention=self.lang.convention)
@@ -299,7 +300,7 @@ class LapPolicy:
             try:
                 q = parse_request(request, default_frame=self.cfg.default_frame)
                 variant = self.model.config.variant
-                if q.decode_text and variant not in TEXT_VARIANTS:
+                if q.decode_text and not self.method.decodes_language_action:
                     raise RequestError(f"decode_text: variant {variant!r} has no language-action text to decode")
                 if q.decode_text and not (self.cfg.decode_text or self.cfg.allow_request_decode_text):
                     raise RequestError(
@@ -326,8 +327,8 @@ class LapPolicy:
     @torch.inference_mode()
     def _run(self, queries: Sequence[Query], batches: Sequence[Batch]) -> tuple[np.ndarray, dict[int, str]]:
         batch = _cat(batches).to(self.device)
-        if self.vla0 is not None:
-            return self._run_vla0(batch)
+        if self.method.answer_chunks is not None:
+            return self.method.answer_chunks(self.model, self.tokenizer, batch, self.answer_format)
         noise_BAD = torch.stack([self._noise(q) for q in queries]).to(self.device)
         actions_BAD = self.model.sample_actions(
             batch, num_steps=self.cfg.num_steps, noise=noise_BAD, use_cache=self.cfg.use_cache
@@ -342,18 +343,8 @@ class LapPolicy:
             texts = {b: self.tokenizer.decode(row).strip() for b, row in zip(decode, ids, strict=True)}
         return actions_BAD.float().cpu().numpy(), texts
 
-    def _run_vla0(self, batch: Batch) -> tuple[np.ndarray, dict[int, str]]:
-        """Greedy answers decoded as normalized chunks; NaN rows where an answer is not H x 7 integers."""
-        ids = self.model.generate(batch, max_new_tokens=self.model.config.max_token_len).cpu().tolist()
-        texts = {b: self.tokenizer.decode(row).strip() for b, row in enumerate(ids)}
-        chunks = np.full((len(ids), self.vla0.horizon, self.vla0.dim), np.nan)
-        for b, text in texts.items():
-            with contextlib.suppress(ValueError):  # _respond reports it (text_error) and answers with a hold
-                chunks[b] = self.vla0.decode_text(text)
-        return chunks, texts
-
     def _respond(self, q: Query, actions_AD: np.ndarray, text: str | None) -> dict[str, Any] | ServeError:
-        unparsed = self.vla0 is not None and bool(np.isnan(actions_AD).any())
+        unparsed = self.answer_format is not None and bool(np.isnan(actions_AD).any())
         try:
             if unparsed:  # hold: no motion, the gripper as it is (a failed answer never moves the robot)
                 hold = np.zeros_like(actions_AD)
@@ -365,11 +356,11 @@ class LapPolicy:
                 response = chunk_response(actions_AD, q.state, self.norm, self.cfg.safety, per_step=per_step)
         except ServeError as exc:
             return exc
-        if self.vla0 is not None:
+        if self.answer_format is not None:
             response["text"] = text
             if unparsed:
                 try:
-                    self.vla0.decode_text(text or "")
+                    self.answer_format.decode_text(text or "")
                 except ValueError as exc:
                     response["text_error"] = str(exc)
             return response

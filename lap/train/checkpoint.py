@@ -46,7 +46,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from lap.config import LanguageActionConfig
-from lap.language_action import FastTokens, NormStats
+from lap.language_action import NormStats
+from lap.methods.pi05_fast import FastTokens
 from lap.train import parallel
 from lap.train.job import TrainJob
 from lap.train.optim import Ema

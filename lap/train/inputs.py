@@ -14,10 +14,12 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import LoaderConfig
-from lap.data.collate import Collator, target_format_for
+from lap.data.collate import Collator
 from lap.data.loader import LoaderState, ShardLoader
 from lap.data.shard_files import load_manifest
-from lap.language_action import FastTokens, TargetFormat
+from lap.language_action import TargetFormat
+from lap.methods import registry as methods
+from lap.methods.pi05_fast import FastTokens
 from lap.train.job import TrainJob, load_text_tokenizer, tokenizer_dir
 from lap.train.parallel import Runtime
 from lap.types import Batch, Tokenizer
@@ -50,15 +52,17 @@ def load_assets(job: TrainJob) -> Assets:
         shards_dir=shards,
         manifest=manifest,
         tokenizer=load_text_tokenizer(tokenizer_dir(job)),
-        target_format=target_format_for(job.method, shards, job.language_action, horizon=job.model.action_horizon),
+        target_format=methods.make_target_format(
+            job.method, shards_dir=shards, lang=job.language_action, horizon=job.model.action_horizon
+        ),
         norm_stats_path=stats,
     )
 
 
 def loader_config(job: TrainJob) -> LoaderConfig:
-    """The loader section with the micro-batch size; VQA rows only for lap_cotrain."""
+    """The loader section with the micro-batch size; VQA rows only for a method that co-trains on them."""
     size = job.train.micro_batch_size or job.loader.batch_size
-    return job.loader.model_copy(update={"batch_size": size, "vqa": job.method == "lap_cotrain"})
+    return job.loader.model_copy(update={"batch_size": size, "vqa": methods.get(job.method).vqa_rows})
 
 
 def make_collator(job: TrainJob, assets: Assets) -> Collator:

@@ -98,8 +98,10 @@ def unwrap(module: nn.Module) -> LapModel:
 
 
 def find_unused(cfg: ParallelConfig, model: LapModel) -> bool:
-    """pi0 trains no CE, so the last VLM layer's MLP and the final VLM norm get no gradient."""
-    return cfg.find_unused_parameters if cfg.find_unused_parameters is not None else model.config.variant == "pi0"
+    """The method's default (pi0 trains no CE, so the last VLM layer's MLP and the final VLM norm get no gradient)."""
+    if cfg.find_unused_parameters is not None:
+        return cfg.find_unused_parameters
+    return model.config.method.find_unused_parameters
 
 
 def strategy(cfg: ParallelConfig, runtime: Runtime) -> str:

@@ -44,6 +44,7 @@ import torch
 from torch import nn
 
 from lap.config import EmaConfig, ModelConfig, OptimConfig, ParallelConfig
+from lap.methods import registry as methods
 from lap.model.config import derive, get_preset
 from lap.model.losses import answer_rows
 from lap.model.synthetic import BOS, EOS, PAD
@@ -53,9 +54,6 @@ from lap.train.optim import Ema, build_optimizer
 from lap.types import STATE_DIM, Batch
 
 Strategy = Literal["none", "ddp", "fsdp2"]
-DEFAULT_ANSWER_TOKENS = {"lap": 32, "lap_cotrain": 32, "pi05_fast": 64, "pi0": 0, "vla0": 300}
-"""Supervised answer tokens per sample (EOS included) when not given: a LAP language-action of 3-4 clauses
-and the gripper, FAST tokens of a 16 x 7 chunk, none for pi0, 70 VLA-0 integers with their spaces."""
 PARTS = ("parameters", "gradients", "optimizer", "ema", "activations", "temporaries", "communication", "inputs")
 """The kinds a peak is broken into (StepMemory.parts)."""
 _TRACKER_KINDS = {
@@ -74,7 +72,7 @@ class StepSpec:
     """One rank's training step: model, parallelism, batch and kernels."""
 
     preset: str
-    variant: str = "lap"
+    variant: str = methods.DEFAULT
     strategy: Strategy = "fsdp2"
     world_size: int = 8
     micro_batch: int = 8
@@ -89,7 +87,7 @@ class StepSpec:
     text_tokens: int | None = None
     """L; None: the preset's max_token_len (the loader's longest batch; loader.pad_multiple pads shorter ones less)."""
     answer_tokens: int | None = None
-    """M; None: DEFAULT_ANSWER_TOKENS of the variant."""
+    """M; None: the variant's answer_tokens (lap.methods)."""
     ema: bool = True
     reshard_after_forward: bool = True
     fsdp_reduce_every_micro_batch: bool = True
@@ -115,7 +113,7 @@ class StepSpec:
     def num_answer_tokens(self) -> int:
         if not self.model.has_ce:
             return 0
-        default = min(DEFAULT_ANSWER_TOKENS[self.variant], self.num_text_tokens - 2)
+        default = min(methods.get(self.variant).answer_tokens, self.num_text_tokens - 2)
         return default if self.answer_tokens is None else self.answer_tokens
 
     @property

@@ -19,7 +19,8 @@ from lap.eval.offline import (
     offline_intervals,
     read_split,
 )
-from lap.language_action import FastTokens, NormStats
+from lap.language_action import NormStats
+from lap.methods.pi05_fast import FastTokens
 from lap.model import load_tokenizer
 from lap.model.config import get_preset
 from lap.model.vla import LapModel

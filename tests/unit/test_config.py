@@ -176,7 +176,7 @@ def test_plain_config_check_validates_every_profile(tmp_path, repo_root):
 
 
 def test_reference_convention_takes_the_reference_vla0():
-    from lap.language_action.targets import Vla0Digits
+    from lap.methods.vla0 import Vla0Digits
 
     assert config.REFERENCE_VLA0_MAX_TOKEN_LEN == Vla0Digits.REFERENCE_MAX_TOKEN_LEN
     vla0 = {"action_horizon": 10, "max_token_len": 390, "language_loss_weight": 0.6}

@@ -12,10 +12,12 @@ import torch
 
 from lap.config import LoaderConfig
 from lap.data.augment import augment_batch, drop_wrist, make_generator
-from lap.data.collate import FAST_OFFSET, Collator, collate_ray_batch, target_format_for
+from lap.data.collate import FAST_OFFSET, Collator, collate_ray_batch
 from lap.data.loader import LoaderState, ShardLoader
 from lap.data.shard_files import load_manifest
-from lap.language_action import FastTokens, Vla0Digits
+from lap.methods.pi05_fast import FastTokens
+from lap.methods.registry import make_target_format
+from lap.methods.vla0 import Vla0Digits
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # one torch thread per module (tests/conftest.py)
 
@@ -28,7 +30,7 @@ def tokenizer(shards):
 
 
 def _collator(tokenizer, shards, variant="lap", max_len=96):
-    return Collator(tokenizer, target_format_for(variant, shards), max_token_len=max_len)
+    return Collator(tokenizer, make_target_format(variant, shards_dir=shards), max_token_len=max_len)
 
 
 def _take(loader, n):
@@ -89,7 +91,7 @@ class _Finalized:
 def test_workers_never_free_objects_they_inherited_from_the_parent(shards, tokenizer, tmp_path):
     """A forked worker that freed a PyAV decoder of the parent's deadlocked (its threads are not copied)."""
     freed = tmp_path / "freed_by"
-    collator = _CollectingCollator(tokenizer, target_format_for("lap", shards), max_token_len=96)
+    collator = _CollectingCollator(tokenizer, make_target_format("lap", shards_dir=shards), max_token_len=96)
     cfg = LoaderConfig(batch_size=16, augment=False, num_workers=2)
     gc.disable()  # keep the cycle alive until the loader forks, as a busy process would
     try:
@@ -192,7 +194,7 @@ def test_lap_collation_tokens_masks_and_weights(shards, tokenizer):
 
 def test_prompts_without_state_tokens(shards, tokenizer):
     rows = _train_rows(shards)[:16]
-    for fmt in (target_format_for("lap", shards), target_format_for("pi05_fast", shards)):
+    for fmt in (make_target_format("lap", shards_dir=shards), make_target_format("pi05_fast", shards_dir=shards)):
         with_state = Collator(tokenizer, fmt, max_token_len=96)(rows)
         without = Collator(tokenizer, fmt, max_token_len=96, prompt_state=False)(rows)
         for b in range(len(rows)):
@@ -208,7 +210,7 @@ def test_prompts_without_state_tokens(shards, tokenizer):
 
 def test_fast_vla0_and_none_targets(shards, tokenizer):
     rows = _train_rows(shards)[:16]
-    fast = target_format_for("pi05_fast", shards)
+    fast = make_target_format("pi05_fast", shards_dir=shards)
     batch = Collator(tokenizer, fast, max_token_len=96)(rows)
     top = tokenizer.vocab_size - 1 - FAST_OFFSET
     separator = tokenizer.encode("|")
@@ -218,7 +220,7 @@ def test_fast_vla0_and_none_targets(shards, tokenizer):
         chunk = np.asarray(row["actions"], np.float64).reshape(16, 7)
         assert np.abs(fast.decode([top - i for i in target]) - chunk).max() <= fast.max_error + 1e-6
         assert batch.ce_weight[b] == (0.0 if row["idle"] else 1.0)
-    vla0 = Collator(tokenizer, target_format_for("vla0", shards), max_token_len=390)(rows)
+    vla0 = Collator(tokenizer, make_target_format("vla0", shards_dir=shards), max_token_len=390)(rows)
     for b, row in enumerate(rows):
         text = tokenizer.decode(vla0.tokens[b][vla0.target_mask[b]].tolist())
         chunk = np.asarray(row["actions"], np.float64).reshape(16, 7)[:10]
@@ -226,12 +228,12 @@ def test_fast_vla0_and_none_targets(shards, tokenizer):
         prompt = tokenizer.decode(vla0.tokens[b][vla0.token_valid[b] & ~vla0.target_mask[b]].tolist())
         assert prompt.startswith("Analyze the input image") and "State:" not in prompt
     assert (vla0.ce_weight == 1).all()  # the digits describe the chunk, not the (idle) language-action
-    short = Collator(tokenizer, target_format_for("vla0", shards, horizon=5), max_token_len=256)(rows)
+    short = Collator(tokenizer, make_target_format("vla0", shards_dir=shards, horizon=5), max_token_len=256)(rows)
     for b, row in enumerate(rows):  # the model's action_horizon: its first 5 steps, 35 integers
         text = tokenizer.decode(short.tokens[b][short.target_mask[b]].tolist())
         chunk = np.asarray(row["actions"], np.float64).reshape(16, 7)[:5]
         assert np.abs(Vla0Digits(horizon=5).decode_text(text) - chunk).max() <= 1e-3 + 1e-6
-    none = Collator(tokenizer, target_format_for("pi0", shards), max_token_len=96)(rows)
+    none = Collator(tokenizer, make_target_format("pi0", shards_dir=shards), max_token_len=96)(rows)
     assert (none.ce_weight == 0).all() and not none.target_mask.any() and (none.flow_weight == 1).all()
     with pytest.raises(ValueError, match="reserved ids"):
         Collator(tokenizer, FastTokens(vocab_size=1024), max_token_len=96)
@@ -256,7 +258,7 @@ def test_truncation_is_counted_or_rejected(shards, tokenizer):
     batch = collator(rows)
     assert collator.num_truncated == 8 and batch.token_valid.all()
     assert not batch.target_mask.any() and (batch.ce_weight == 0).all()  # the whole target was cut
-    strict = Collator(tokenizer, target_format_for("lap", shards), max_token_len=20, truncation="error")
+    strict = Collator(tokenizer, make_target_format("lap", shards_dir=shards), max_token_len=20, truncation="error")
     with pytest.raises(ValueError, match="tokens exceed max_token_len 20"):
         strict(rows)
     loader = ShardLoader(shards, _collator(tokenizer, shards, max_len=40), LoaderConfig(batch_size=16), epochs=1)

@@ -14,7 +14,8 @@ import pytest
 
 from lap.data.collate import Collator
 from lap.data.rows import encode_jpeg
-from lap.language_action import LapText, build_prompt, state_tokens
+from lap.language_action import build_prompt, state_tokens
+from lap.methods.lap import LapText
 from lap.model.tokenizer import load_tokenizer
 from lap.types import LASample
 

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from lap.data.collate import Collator
-from lap.language_action import LapText, normalize, state_tokens
+from lap.language_action import normalize, state_tokens
+from lap.methods.lap import LapText
 from lap.serve.policy import serving_dtypes
 from lap.serve.protocol import RequestError
 from lap.serve.request import example_request, parse_request
@@ -164,7 +165,7 @@ def _vla0_policy():
 
 def test_vla0_chunks_are_its_decoded_answer_and_a_bad_answer_holds(monkeypatch):
     from lap.language_action import unnormalize
-    from lap.language_action.targets import Vla0Digits
+    from lap.methods.vla0 import Vla0Digits
 
     policy = _vla0_policy()
     req = example_request(policy.metadata, seed=0)

@@ -20,7 +20,8 @@ from lap.data.shards.mixture import plan_mixture
 from lap.data.shards.samples import episode_chunks, episode_state
 from lap.data.shards.stats import load_stats_manifest, run_stats
 from lap.files import sha256_file
-from lap.language_action import FastTokens, NormStats, normalize
+from lap.language_action import NormStats, normalize
+from lap.methods.pi05_fast import FastTokens
 from tests.helpers.shards import PARTS, WEIGHTS, cached_build, configs
 
 

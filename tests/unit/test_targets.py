@@ -1,4 +1,4 @@
-"""Baseline target formats: LAP text, VLA-0 digits, FAST tokens, none."""
+"""The methods' target formats (lap.methods): LAP text, VLA-0 digits, FAST tokens, none."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lap.language_action import targets as tg
+from lap.methods.pi05_fast import FastTokens
+from lap.methods.registry import make_target_format
+from lap.methods.vla0 import Vla0Digits
 from lap.types import LASample
 
 
@@ -29,36 +31,36 @@ def _smooth_chunks(n: int, seed: int, horizon: int = 16) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def fast() -> tg.FastTokens:
-    return tg.FastTokens().fit(_smooth_chunks(1500, seed=0))
+def fast() -> FastTokens:
+    return FastTokens().fit(_smooth_chunks(1500, seed=0))
 
 
 # -- LAP and none ----------------------------------------------------------------------------------------
 
 
 def test_lap_and_none():
-    lap = tg.make_target_format("lap")
+    lap = make_target_format("lap")
     assert (lap.name, lap.kind) == ("lap", "text")
     assert lap.target_text(_sample(np.zeros((16, 7)))) == "move up 2 cm, open gripper"
     np.testing.assert_allclose(lap.decode_text("move up 2 cm, close gripper"), [0, 0, 0.02, 0, 0, 0, 0])
     assert lap.prompt("lift it", "base", "1 2").startswith(
         "Task: lift it, predict the robot's action in the robot base"
     )
-    none = tg.make_target_format("none")
+    none = make_target_format("pi0")
     assert none.kind == "none" and "State: 3 4; Answer: " in none.prompt("x", "end_effector", "3 4")
     with pytest.raises(ValueError, match="'none' .* has no text target"):
         none.target_text(_sample(np.zeros((16, 7))))
     with pytest.raises(ValueError, match="'lap' .* has no token-id target"):
         lap.target_ids(np.zeros((16, 7)))
-    with pytest.raises(ValueError, match="target format: expected"):
-        tg.make_target_format("rt2")
+    with pytest.raises(ValueError, match="method: expected one of lap, pi05_fast, pi0, vla0, lap_cotrain, got 'rt2'"):
+        make_target_format("rt2")
 
 
 # -- VLA-0 -------------------------------------------------------------------------------------------------
 
 
 def test_vla0_digits_hand_cases():
-    v = tg.make_target_format("vla0")
+    v = make_target_format("vla0")
     chunk = np.zeros((10, 7))
     chunk[0, :4] = [-1.0, 1.0, 0.0015, 0.001]
     chunk[1, 0] = 3.0  # clipped to 1 as the reference does
@@ -76,7 +78,7 @@ def test_vla0_digits_hand_cases():
 
 
 def test_vla0_errors():
-    v = tg.Vla0Digits()
+    v = Vla0Digits()
     with pytest.raises(ValueError, match="expected 70 integers, got 69"):
         v.decode_text(" ".join(["1"] * 69))
     with pytest.raises(ValueError, match=r"'1001' is not an integer in \[0, 1000\]"):
@@ -119,12 +121,12 @@ def test_fast_bound_holds_for_any_normalized_chunk(fast, seed, spiky):
 
 def test_fast_save_load_and_errors(fast, tmp_path):
     chunk = _smooth_chunks(1, seed=5)[0]
-    fast.save(tmp_path / "fast")
-    loaded = tg.make_target_format("fast", fast_dir=tmp_path / "fast")
+    fast.save(tmp_path / "tokenizers" / "fast")
+    loaded = make_target_format("pi05_fast", shards_dir=tmp_path)  # the shards' tokenizers/fast
     assert loaded.encode(chunk) == fast.encode(chunk)
     np.testing.assert_array_equal(loaded.decode(fast.encode(chunk)), fast.decode(fast.encode(chunk)))
     with pytest.raises(ValueError, match="not trained"):
-        tg.FastTokens().encode(chunk)
+        FastTokens().encode(chunk)
     with pytest.raises(ValueError, match=r"expected normalized values in \[-1, 1\]"):
         fast.encode(chunk * 3)
     with pytest.raises(ValueError, match="is not in the vocabulary"):
@@ -132,6 +134,6 @@ def test_fast_save_load_and_errors(fast, tmp_path):
     with pytest.raises(ValueError, match="decode to .* coefficients, expected 16 x 7"):
         fast.decode(fast.encode(chunk)[:-1])
     with pytest.raises(ValueError, match="missing fast.json"):
-        tg.FastTokens.load(tmp_path)
+        FastTokens.load(tmp_path)
     with pytest.raises(ValueError, match="vocab_size 64 is smaller than the integer alphabet"):
-        tg.FastTokens(vocab_size=64)
+        FastTokens(vocab_size=64)

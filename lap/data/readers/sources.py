@@ -17,6 +17,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from lap import PROJECT_NAME
 from lap.data.errors import DatasetError
 from lap.data.readers import rlds
 from lap.data.readers.jsonfile import read_json
@@ -194,7 +195,7 @@ def lerobot_raw(dataset: LeRobotDataset, index: int, *, videos: bool = True, nam
     metadata["feature_names"] = feature_names(dataset.features)
     side = _side_meta(dataset.root)
     if side is not None:
-        metadata["lap"] = side
+        metadata[PROJECT_NAME] = side
     return RawEpisode(metadata=metadata, steps=steps, source=f"{dataset.root}:{index}")
 
 

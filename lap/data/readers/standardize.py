@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from lap import PROJECT_NAME
 from lap.data.readers.kinematics import chain_for, model_positions
 from lap.data.readers.raw import RawEpisode
 from lap.data.readers.sources import EXCLUDED, SkipCounter, SkipPolicy, disjoint_ranges, iter_raw, slice_raw
@@ -245,7 +246,7 @@ def instructions(entry: DatasetEntry, raw: RawEpisode) -> list[str]:
 def _side_value(entry: DatasetEntry, raw: RawEpisode, value: Any, key: str) -> Any:
     if value != FROM_META:
         return value
-    side = raw.metadata.get("lap")
+    side = raw.metadata.get(PROJECT_NAME)
     if not isinstance(side, dict) or key not in side:
         raise EpisodeError(f"{_where(entry, raw)}: {FROM_META} with key {key!r} is required by the table entry")
     return side[key]
@@ -361,7 +362,7 @@ def standardize_episode(entry: DatasetEntry | str, raw: RawEpisode, *, with_imag
     joints = None
     if entry.joints_key:
         joints = np.asarray(_lookup(entry, raw, entry.joints_key), dtype=np.float64).reshape(len(raw), -1)
-    side = raw.metadata.get("lap") if isinstance(raw.metadata.get("lap"), dict) else {}
+    side = raw.metadata.get(PROJECT_NAME) if isinstance(raw.metadata.get(PROJECT_NAME), dict) else {}
     scalars = {k: v for k, v in raw.metadata.items() if isinstance(v, str | int | float | bool | np.generic)}
     return Episode(
         dataset=entry.name,

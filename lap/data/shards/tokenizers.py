@@ -11,7 +11,8 @@ import numpy as np
 from lap.data.config import DataConfig, ShardsConfig
 from lap.data.shard_files import iter_rows
 from lap.files import sha256_file
-from lap.language_action import FastTokens, Vla0Digits
+from lap.methods.pi05_fast import FastTokens
+from lap.methods.vla0 import Vla0Digits
 from lap.types import ACTION_DIM
 
 TokenizerTrainer = Callable[[Iterable[str], int, int], Any]
