@@ -233,11 +233,15 @@ def test_a_zero_length_episode_is_the_same_counted_skip_in_stats_and_shards(src,
     check_skips("s", counts[True], 0.5)
 
 
-def test_an_overflowing_feature_shape_names_the_file_and_is_skippable(src, root, pristine):
+@pytest.mark.parametrize("feature", ["observation.state.ee_pos", "observation.state.ee_quat"])
+def test_an_overflowing_feature_shape_names_the_file_and_is_skippable(feature, src, root, pristine):
+    """[2**62 + 1, 4] on a feature of 3 values a frame (ee_pos) and of 4 (ee_quat): np.prod would wrap the shape's
+    size around to 4, so for ee_quat the cell count would agree and numpy's reshape fail with "cannot reshape" (no
+    file named, not skippable); Python ints do not wrap."""
     info = json.loads((root / "meta/info.json").read_text())
-    info["features"]["observation.state.ee_pos"]["shape"] = [2**62 + 1, 4]
+    info["features"][feature]["shape"] = [2**62 + 1, 4]
     _edit_info(root, features=info["features"])
-    with pytest.raises(DatasetError, match=rf"{root / DATA}: episode 0 feature 'observation.state.ee_pos': cells do "
+    with pytest.raises(DatasetError, match=rf"{root / DATA}: episode 0 feature '{feature}': cells do "
                        rf"not all have info.json's shape \[{2**62 + 1}, 4\]"):  # fmt: skip
         LeRobotDataset(root).episode(0, videos=False)
     counter = SkipCounter()
@@ -336,21 +340,6 @@ def test_invalid_utf8_in_the_episode_rows_tasks_names_the_file(root):
 
 
 # -- gaps found by reverting each fix (each fails when its fix is reverted) ----------------
-
-
-def test_an_overflowing_shape_whose_wrapped_size_matches_the_cells_names_the_file(src, root, pristine):
-    """[2**62 + 1, 4] on ee_quat (4 values a frame): np.prod wraps the shape's size around to 4, so the cell count
-    agrees and numpy's reshape fails with "cannot reshape" (no file named, not skippable); Python ints do not wrap.
-    (The ee_pos test above has 3 values a frame: its cell count disagrees whether or not the product wraps.)"""
-    info = json.loads((root / "meta/info.json").read_text())
-    info["features"]["observation.state.ee_quat"]["shape"] = [2**62 + 1, 4]
-    _edit_info(root, features=info["features"])
-    with pytest.raises(DatasetError, match=rf"{root / DATA}: episode 0 feature 'observation.state.ee_quat': cells do "
-                       rf"not all have info.json's shape \[{2**62 + 1}, 4\]"):  # fmt: skip
-        LeRobotDataset(root).episode(0, videos=False)
-    counter = SkipCounter()
-    assert list(read_block(_block(src), SkipPolicy(skip_invalid=True), counter, with_images=False)) == []
-    assert counter.skipped_episodes == {"unreadable": 3} and counter.steps_seen == sum(pristine[1])
 
 
 def test_an_rlds_filepath_template_with_an_attribute_is_a_named_error(tmp_path):
