@@ -97,7 +97,9 @@ def _completed_pipeline(repo_root: Path, repo: Path, env: dict[str, str], tmp_pa
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     for name in ("stats", "shards"):
         shutil.copytree(out / name, repo / "outputs" / name)
-    shutil.copy(out / "shards_metrics.json", repo / "outputs" / "shards_metrics.json")
+    for name in ("stats_metrics.json", "shards_metrics.json"):  # the stages' timings, beside their outputs
+        shutil.copy(out / name, repo / "outputs" / name)
+    (repo / "data" / "sim_metrics.json").write_text('{"seconds": 0.0}\n')  # the stand-in's: nothing recorded
     _run([sys.executable, "-m", "pipelines.fetch", "--params", "params.yaml"], repo, env)
     _run([sys.executable, "-m", "pipelines.pretrain", "--params", "params.yaml", "--method", "lap"], repo, env)
     (repo / ".gitignore").write_text("/data/raw/\n/outputs/ray_results/\n__pycache__/\n/ep.npz\n")
