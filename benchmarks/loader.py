@@ -104,7 +104,10 @@ def _recorded(root: Path, episodes: int) -> bool:
 
 def build(base: Path, sources: Path) -> Path:
     data = DataConfig(
-        mixtures={"b": (SourceConfig(name="sim", path=str(sources), entry="sim"),)}, mixture="b", val_fraction=0.0
+        mixtures={"b": (SourceConfig(name="sim", path=str(sources), entry="sim"),)},
+        mixture="b",
+        val_fraction=0.0,
+        val_episodes=0,
     )
     run_stats(data, StatsConfig(out_dir=str(base / "stats"), executor="local", progress=False))
     cfg = ShardsConfig(

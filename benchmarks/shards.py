@@ -69,7 +69,9 @@ def write_inputs(root: Path, episodes: int, frame_size: int) -> int:
 
 def write_params(path: Path, root: Path, out: Path, image_size: int) -> Path:
     sources = tuple(SourceConfig(name=n, path=str(root / n), entry="sim", weight=1.0) for n in ARMS)
-    data = DataConfig(mixtures={"bench": sources}, mixture="bench", block_episodes=4)
+    data = DataConfig(
+        mixtures={"bench": sources}, mixture="bench", block_episodes=4, val_fraction=0.025, val_episodes=0
+    )
     stats = StatsConfig(out_dir=str(out / "stats"), executor="local", progress=False)
     # Shards, buckets and tokenizer samples smaller than the 1x input, so that both sizes run in the regime
     # where these parameters (not the input) bound the memory.
@@ -109,7 +111,7 @@ def run_scale(base: Path, scale: int, args: argparse.Namespace) -> dict[str, flo
     subprocess.run(
         [sys.executable, "-m", "pipelines.stats", "--params", str(params)], cwd=REPO, check=True, capture_output=True
     )
-    stats_s = json.loads((out / "stats" / "manifest.json").read_text())["seconds"]
+    stats_s = json.loads((out / "stats_metrics.json").read_text())["seconds"]  # beside the output
     seconds, rss = measured([sys.executable, "-m", "pipelines.shards", "--params", str(params)])
     shards = out / "shards"
     manifest = json.loads((shards / "manifest.json").read_text())

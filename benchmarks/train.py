@@ -58,7 +58,7 @@ def build_shards(root: Path) -> Path:
     for i, (arm, held) in enumerate((("panda", False), ("sawyer", False), ("ur5e", True))):
         write_sim_like_dataset(root / "src" / f"{arm}__lift", embodiment=arm, num_episodes=8, held_out=held, seed=i)
     data = DataConfig(mixtures={"bench": (SourceConfig(name="sim", path=str(root / "src"), entry="sim"),)},
-                      mixture="bench", val_fraction=0.1)  # fmt: skip
+                      mixture="bench", val_fraction=0.1, val_episodes=0)  # fmt: skip
     run_stats(data, StatsConfig(out_dir=str(root / "stats"), executor="local", progress=False))
     cfg = ShardsConfig(out_dir=str(root / "shards"), stats_dir=str(root / "stats"), executor="local", progress=False,
                        rows_per_shard=512, rows_per_group=32, fast_fit_rows=2000, text_fit_rows=2000)  # fmt: skip
