@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 def _eval(tmp_path, policy: str, embodiment: str, trials: int = 20) -> dict[str, float]:
     params, out = tmp_path / "params.yaml", tmp_path / f"{policy}_{embodiment}.json"
-    params.write_text("{}\n")  # every default
+    params.write_text(json.dumps({"sim": {"tasks": list(TASKS)}}) + "\n")  # every task (the default records lift)
     args = ["sim", "eval", "--policy", policy, "--embodiment", embodiment, "--trials", str(trials), "--no-render",
             "--json", str(out), "--params", str(params)]  # fmt: skip
     result = CliRunner().invoke(lap_main, args)
