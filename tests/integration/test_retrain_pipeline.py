@@ -73,6 +73,7 @@ def params(remote: Path, num_steps: int) -> dict[str, Any]:
             "balance_weights": False,
             "block_episodes": 3,
             "val_fraction": 0.15,
+            "val_episodes": 0,  # val_fraction alone (the default also holds 5 episodes per dataset out)
         },
         "stats": {"executor": "local", "progress": False},
         "shards": {

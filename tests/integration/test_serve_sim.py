@@ -60,6 +60,8 @@ def test_lap_sim_eval_runs_through_a_server(tmp_path):
     import subprocess
     import sys
 
+    from lap.config import SimConfig
+
     cfg = serve_config()
     with running(tiny_policy(cfg), cfg) as server:
         out = tmp_path / "eval.json"
@@ -71,4 +73,5 @@ def test_lap_sim_eval_runs_through_a_server(tmp_path):
         requests = server.server.stats.requests
     (result,) = json.loads(out.read_text())
     assert result["policy"] == "server" and len(result["trials"]) == 1
-    assert requests == -(-result["trials"][0]["steps"] // 8)  # one query per 8 executed actions
+    per_query = SimConfig().closed_loop.actions_per_query  # `lap sim eval`'s default (no params.yaml in tmp_path)
+    assert requests == -(-result["trials"][0]["steps"] // per_query)  # one query per executed chunk
