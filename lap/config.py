@@ -1105,24 +1105,23 @@ DEFAULT_OVERRIDES: dict[str, str] = {
 default; every other key params.yaml holds equals the default (tests/unit/test_config_defaults.py,
 `default_disagreements`). A path also covers the keys below it."""
 
-EQUAL_KEYS: tuple[tuple[str, str, str], ...] = (
-    ("serve.jpeg_quality", "shards.jpeg_quality", "the served model sees the JPEG artifacts it was trained on"),
-    ("evaluate.closed_loop.jpeg_quality", "shards.jpeg_quality", "the policy sees the JPEG artifacts it trained on"),
-    ("evaluate.closed_loop.image_size", "sim.image_size", "trials render at the demonstrations' camera size"),
-    ("evaluate.closed_loop.fps", "sim.fps", "trials run at the demonstrations' control rate"),
+_CLOSED_LOOP_EQUAL: tuple[tuple[str, str, str], ...] = (
+    ("jpeg_quality", "shards.jpeg_quality", "the policy sees the JPEG artifacts it trained on"),
+    ("image_size", "sim.image_size", "trials render at the demonstrations' camera size"),
+    ("fps", "sim.fps", "trials run at the demonstrations' control rate"),
     (
-        "evaluate.closed_loop.trials.actions_per_query",
+        "trials.actions_per_query",
         "sim.closed_loop.actions_per_query",
         "the evaluation executes chunks as the `lap sim eval` runs its recipe was chosen on did",
     ),
-    ("retrain.evaluation.closed_loop.jpeg_quality", "shards.jpeg_quality", "as evaluate.closed_loop's"),
-    ("retrain.evaluation.closed_loop.image_size", "sim.image_size", "as evaluate.closed_loop's"),
-    ("retrain.evaluation.closed_loop.fps", "sim.fps", "as evaluate.closed_loop's"),
-    (
-        "retrain.evaluation.closed_loop.trials.actions_per_query",
-        "sim.closed_loop.actions_per_query",
-        "as evaluate.closed_loop's",
-    ),
+)
+"""(key below a closed_loop section, other key, why): what the evaluate stage's and the retraining job's closed
+loops must both keep equal to the recording."""
+
+EQUAL_KEYS: tuple[tuple[str, str, str], ...] = (
+    ("serve.jpeg_quality", "shards.jpeg_quality", "the served model sees the JPEG artifacts it was trained on"),
+    *((f"evaluate.closed_loop.{key}", other, why) for key, other, why in _CLOSED_LOOP_EQUAL),
+    *((f"retrain.evaluation.closed_loop.{key}", other, why) for key, other, why in _CLOSED_LOOP_EQUAL),
 )
 """(key, other key, why): values that must be equal, checked by Params (a key under a section that is None, such
 as retrain.evaluation.closed_loop left to the evaluate stage's, is not checked)."""

@@ -14,7 +14,6 @@ local Ray instance on this machine's cores, or the cluster when RAY_ADDRESS is s
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 import shutil
@@ -161,7 +160,7 @@ def run(params: Params) -> dict[str, Any]:
         "embodiments": summarize(rows),
         "blocks": rows,
     }
-    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    atomic_write_json(out_dir / MANIFEST, manifest)
     atomic_write_json(timings_path(out_dir), timing)  # beside the output: the same recording keeps its hash
     logger.info(
         "sim: %d episodes, %d steps, %d discarded expert failures in %.0f s",

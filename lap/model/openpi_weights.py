@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from lap.model.config import DecoderConfig, ModelConfig, VisionConfig
+from lap.model.weights import raise_if_bad
 
 LeafPath = tuple[str, ...]
 """A leaf's path inside the stored tree, without the leading "params" and the trailing "value"."""
@@ -316,18 +317,8 @@ def convert_leaves(
     unfilled = sorted(set(expected) - set(state) - explained)
     problems = {"unmapped leaves": unmapped, "missing leaves": missing, "shape mismatches": mismatched,
                 "parameters no leaf maps to": unfilled}  # fmt: skip
-    _raise_if_bad(problems)
+    raise_if_bad("reference checkpoint does not map onto the model", problems, shown=40)
     return state
-
-
-def _raise_if_bad(problems: Mapping[str, list[str]]) -> None:
-    lines = []
-    for kind, items in problems.items():
-        if items:
-            shown = "\n    ".join(items[:40]) + (f"\n    ... and {len(items) - 40} more" if len(items) > 40 else "")
-            lines.append(f"  {len(items)} {kind}:\n    {shown}")
-    if lines:
-        raise ValueError("reference checkpoint does not map onto the model\n" + "\n".join(lines))
 
 
 def to_tensor(array: np.ndarray) -> Tensor:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -150,19 +151,25 @@ def load_vlm_weights(model: torch.nn.Module, directory: str | Path) -> dict[str,
     if lm_head is not None and not torch.equal(lm_head.to(params["embed.weight"]), params["embed.weight"].detach()):
         mismatched.append("lm_head.weight differs from the token embedding (only tied heads are supported)")
     missing = sorted({name for name, _ in key_map.values()} - filled)
-    _raise_if_bad(directory, unexpected=unexpected, missing=missing, mismatched=mismatched)
+    raise_if_bad(
+        f"{directory}: checkpoint does not match the VLM",
+        {"unexpected": unexpected, "missing": missing, "mismatched": mismatched},
+    )
     log.info("loaded %d VLM tensors from %s (%d files)", len(filled), directory, len(files))
     return {"files": [str(p) for p in files], "tensors": len(filled)}
 
 
-def _raise_if_bad(directory: Path, **problems: list[str]) -> None:
+def raise_if_bad(header: str, problems: Mapping[str, list[str]], *, shown: int = 25) -> None:
+    """ValueError(header + every non-empty kind of problem, the first `shown` items each) when any is non-empty:
+    the one report of a checkpoint that does not fit the model (HF safetensors here, openpi's orbax in
+    lap.model.openpi_weights)."""
     lines = []
     for kind, items in problems.items():
         if items:
-            shown = "\n    ".join(items[:25]) + (f"\n    ... and {len(items) - 25} more" if len(items) > 25 else "")
-            lines.append(f"  {len(items)} {kind}:\n    {shown}")
+            more = f"\n    ... and {len(items) - shown} more" if len(items) > shown else ""
+            lines.append(f"  {len(items)} {kind}:\n    " + "\n    ".join(items[:shown]) + more)
     if lines:
-        raise ValueError(f"{directory}: checkpoint does not match the VLM\n" + "\n".join(lines))
+        raise ValueError(header + "\n" + "\n".join(lines))
 
 
 # -- architecture from config.json ------------------------------------------------------------------
