@@ -263,7 +263,7 @@ evaluate:
     seen_embodiments: [panda, sawyer, iiwa]  # every training arm (the paper: 20 trials x every task x every arm)
     unseen_embodiments: [ur5e, kinova3]      # two held-out arms (the study profile: every arm, lift + stack)
     tasks: [lift]
-    seen_trials: null           # trials per seen (arm, task); null: trials.num_trials, as the held-out pairs
+    seen_trials: 10             # trials per seen (arm, task); null: trials.num_trials, as the held-out pairs
     executor: ray               # trial blocks as Ray tasks, one core each (parallel closed-loop trials)
     num_cpus: null              # null: every core
     trials_per_task: 10

@@ -1099,6 +1099,9 @@ DEFAULT_OVERRIDES: dict[str, str] = {
     "deployment with >= 20 trials per (embodiment, task) (docs/retraining.md)",
     "retrain.gate.closed_loop.require_significance": "the CPU demo's gate, as min_improvement; a real deployment "
     "keeps the model's paired test (docs/retraining.md)",
+    "evaluate.closed_loop.seen_trials": "the CPU default's time budget: 10 trials per training arm (30 seen trials "
+    "pooled over the three) keep `make run` near 45 minutes on two cores; the model's None gives each seen pair the "
+    "held-out pairs' count (20, as the paper): `--set evaluate.closed_loop.seen_trials=null` where time allows",
     "profiles": "named override sets exist only in params.yaml (no stage reads them); the model has none",
 }
 """Key path -> reason for each key where params.yaml (the embedded default) deliberately differs from the models'
