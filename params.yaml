@@ -209,6 +209,7 @@ serve:
     max_step_rotation_deg: 20.0
     workspace_min: [-1.0, -1.0, -0.3]   # box for target positions, m, robot base frame
     workspace_max: [1.0, 1.0, 1.5]
+  robot: null                   # joint-space serving: {model, end_effector, joints, fps, max_joint_velocity, ...}; docs/your-robot.md
 
 sim:
   out_dir: data/sim             # <embodiment>__<task>/ LeRobot v3.0 datasets + manifest.json

@@ -156,6 +156,61 @@ class SafetyConfig(Section):
         return self
 
 
+class RobotConfig(Section):
+    """A joint-commanded arm served in joint space (lap/serve/ik.py): requests carry its joint positions, answers
+    its joint-position targets, solved by inverse kinematics from the model file."""
+
+    model: str = Field(min_length=1)
+    """MJCF (.xml) or URDF (.urdf) file of the arm; relative paths start at the working directory. Meshes are not
+    needed (geometry is dropped before compiling)."""
+    end_effector: str = Field(min_length=1)
+    """Site, else body (a URDF link), whose frame the policy moves: the tool point the training data's poses
+    described."""
+    joints: tuple[str, ...] = Field(min_length=1)
+    """Model joints (hinge or slide) in the order requests send them and answers return them; every other joint
+    of the model is frozen at its reference position."""
+    base: str | None = None
+    """Body whose frame is the robot base frame of the poses. None: the parent of the body of the first joint
+    from the root."""
+    fps: float = Field(gt=0)
+    """Control rate of the chunk's steps (the rate the client executes the joint targets at), Hz."""
+    max_joint_velocity: tuple[float, ...] = Field(min_length=1)
+    """Largest speed of each joint (rad/s hinge, m/s slide), in `joints` order; model files carry none that
+    mujoco reads (URDF's <limit velocity> is dropped), so it is stated here."""
+    velocity_limit_scale: float = Field(1.0, gt=0, le=1)
+    """Fraction of max_joint_velocity the targets may use: a step moves a joint by at most
+    scale * max_joint_velocity / fps."""
+    iterations: int = Field(20, ge=1)
+    """Most QP iterations (mink.solve_ik) per chunk step; a step stops early within the tolerances."""
+    damping: float = Field(1e-3, gt=0)
+    """Levenberg-Marquardt damping of the end-effector task (mink.FrameTask lm_damping), against jumps near
+    singularities."""
+    orientation_cost: float = Field(1.0, ge=0)
+    """Weight of the rotation error against the position error (1 per m, per rad); lower it for a 5-DoF arm
+    that cannot reach every orientation, 0 tracks positions only."""
+    position_tolerance_m: float = Field(5e-4, gt=0)
+    """A step stops iterating when its position error is below this (and the rotation's below its tolerance)."""
+    rotation_tolerance_deg: float = Field(0.5, gt=0)
+    """Rotation-error part of the stopping rule, degrees."""
+    joint_limit_tolerance: float = Field(0.02, ge=0)
+    """How far (rad or m) a request's joint position may lie past a limit (calibration, sag) and still be
+    accepted; it is clipped into the limits as the solve's start. Farther: bad_request."""
+
+    @model_validator(mode="after")
+    def _one_velocity_per_joint(self) -> RobotConfig:
+        if len(self.max_joint_velocity) != len(self.joints):
+            raise FieldError(
+                "max_joint_velocity",
+                f"expected one speed per joint ({len(self.joints)}: {', '.join(self.joints)}), "
+                f"got {len(self.max_joint_velocity)}",
+            )
+        if not all(v > 0 for v in self.max_joint_velocity):
+            raise FieldError("max_joint_velocity", f"speeds must be positive, got {list(self.max_joint_velocity)}")
+        if len(set(self.joints)) != len(self.joints):
+            raise FieldError("joints", f"each joint must be named once, got {list(self.joints)}")
+        return self
+
+
 class ServeConfig(Section):
     host: str = "127.0.0.1"
     """Bind address; loopback by default. Another address needs a token (see allow_remote_without_token)."""
@@ -230,6 +285,9 @@ class ServeConfig(Section):
     """Run one inference at start-up (allocation, compilation) before accepting clients."""
     safety: SafetyConfig = SafetyConfig()
     """Per-step and workspace limits on the served actions."""
+    robot: RobotConfig | None = None
+    """Serve in joint space: requests send this arm's joint positions, answers carry joint-position targets
+    (inverse kinematics, docs/your-robot.md). None: end-effector serving (the 10-D state in, [H, 7] out)."""
 
     @model_validator(mode="after")
     def _weights_match_matmuls(self) -> ServeConfig:

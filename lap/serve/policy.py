@@ -5,7 +5,9 @@ padding and JPEG-coded as the shards store them (lap.data.shards.samples), the p
 the normalized state (lap.language_action), and the loader's Collator (lap.data.loader) for tokens and
 views; a request is one LASample, as a shard row is. The model samples a normalized chunk with the
 prefix encoded once into a read-only key/value cache (LapModel.sample_actions(use_cache=True)); the
-chunk is unnormalized with the checkpoint's statistics and checked by lap/serve/safety.py.
+chunk is unnormalized with the checkpoint's statistics and checked by lap/serve/safety.py. With serve.robot set
+the request carries the arm's joint state and the checked chunk is turned into joint-position targets
+(lap/serve/ik.py, `joint_answer`), checked again against the joint limits.
 
 Legend: B batch (concurrent requests), A action horizon, D action dim (7).
 """
@@ -40,9 +42,10 @@ from lap.language_action import (
 from lap.methods import registry as methods
 from lap.methods.lap import LapText
 from lap.methods.pi0 import NoTarget
+from lap.serve.ik import Arm, chunk_targets
 from lap.serve.protocol import PROTOCOL_VERSION, RequestError, ServeError
 from lap.serve.request import Query, example_request, parse_request
-from lap.serve.safety import apply_safety, apply_safety_per_step
+from lap.serve.safety import apply_joint_safety, apply_safety, apply_safety_per_step
 from lap.types import ACTION_DIM, STATE_DIM, Batch, LASample, Tokenizer
 
 log = logging.getLogger(__name__)
@@ -109,6 +112,26 @@ def chunk_response(
     check = apply_safety_per_step if per_step else apply_safety
     chunk, report = check(unnormalize(actions_AD, norm["actions"]), state, safety)
     return {"actions": chunk.astype(np.float32), "safety": report.to_dict()}
+
+
+def joint_answer(response: dict[str, Any], q: Query, arm: Arm, safety: SafetyConfig) -> dict[str, Any]:
+    """An end-effector answer (its checked cumulative chunk [H, 7]) as joint-position targets: the chunk's absolute
+    targets from the request's pose, solved in turn from its joint state, held to the joint limits (safety.mode).
+    "actions" becomes float32 [H, J]; the end-effector chunk stays under "ee_actions", the gripper (1 = open)
+    under "gripper", the solve's errors and time under "ik"."""
+    assert q.joint_position is not None  # parse_request fills it when given the arm
+    ee_H7 = response["actions"].astype(np.float64)
+    pos_H3, rot_H33 = chunk_targets(ee_H7, q.state)
+    solution = arm.solve(q.joint_position, pos_H3, rot_H33)
+    joints_HJ, report = apply_joint_safety(solution.joints_HJ, q.joint_position, arm.limits, safety)
+    return {
+        **response,
+        "actions": joints_HJ.astype(np.float32),
+        "gripper": np.clip(ee_H7[:, 6], 0.0, 1.0).astype(np.float32),
+        "ee_actions": response["actions"],
+        "ik": solution.to_dict(),
+        "safety": {**response["safety"], **report.to_dict()},
+    }
 
 
 _TEXT_FIELDS = ("tokens", "token_valid", "target_mask")
@@ -178,6 +201,16 @@ class LapPolicy:
             else methods.make_target_format(mc.variant, lang=self.lang, horizon=mc.action_horizon, dim=mc.action_dim)
         )
         self._noise_gen = torch.Generator().manual_seed(cfg.seed)
+        self.arm = None if cfg.robot is None else self._make_arm(cfg)
+
+    def _make_arm(self, cfg: ServeConfig) -> Arm:
+        """serve.robot's arm; joint-space answers are built from cumulative end-effector chunks only."""
+        if self.action_chunk != "cumulative" or self.lang.convention == "reference":
+            raise ValueError(
+                "serve.robot: joint-space serving needs cumulative chunks and the default answer shape, got "
+                f"action_chunk {self.action_chunk!r}, language_action.convention {self.lang.convention!r}"
+            )
+        return Arm(cfg.robot)
 
     @classmethod
     def from_checkpoint(
@@ -234,6 +267,7 @@ class LapPolicy:
             "action_chunk": self.action_chunk,
             "language_action_convention": self.lang.convention,
             "safety": self.cfg.safety.model_dump(mode="json"),
+            **({} if self.arm is None else {"action_space": "joint", "robot": self.arm.metadata()}),
             **self.info,
         }
 
@@ -298,7 +332,7 @@ class LapPolicy:
         queries, batches, slots = [], [], []
         for i, request in enumerate(requests):
             try:
-                q = parse_request(request, default_frame=self.cfg.default_frame)
+                q = parse_request(request, default_frame=self.cfg.default_frame, arm=self.arm)
                 variant = self.model.config.variant
                 if q.decode_text and not self.method.decodes_language_action:
                     raise RequestError(f"decode_text: variant {variant!r} has no language-action text to decode")
@@ -354,6 +388,8 @@ class LapPolicy:
             else:
                 per_step = self.action_chunk == "per_step_delta"
                 response = chunk_response(actions_AD, q.state, self.norm, self.cfg.safety, per_step=per_step)
+            if self.arm is not None:
+                response = joint_answer(response, q, self.arm, self.cfg.safety)
         except ServeError as exc:
             return exc
         if self.answer_format is not None:

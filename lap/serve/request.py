@@ -13,6 +13,14 @@ wrist_image_left; the LAP state must still be sent as `state`). The primary imag
 the wrist image optional (missing: an invalid view, as for datasets without a wrist camera). The
 state is physical: [p (m, base frame), first two columns of R, gripper (1 = open)]. Other keys
 are ignored.
+
+A joint-space server (serve.robot set, lap/serve/ik.py) takes the arm's joint state instead of `state`:
+
+    {"observation": {..., "joint_position": float [J] (serve.robot.joints order; rad, m for slides),
+                     "gripper": float (1 = open, 0 = closed)}, ...}
+
+and computes the 10-D state by forward kinematics (a `state` sent as well is ignored). Joint positions past a
+limit by more than serve.robot.joint_limit_tolerance are refused; closer ones are clipped into the range.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from lap.serve.ik import Arm
 from lap.serve.protocol import RequestError, brief
 from lap.types import STATE_DIM
 
@@ -63,6 +72,7 @@ class Query:
     frame: str  # "base" | "end_effector"
     noise_seed: int | None = None
     decode_text: bool | None = None  # None: the server's setting
+    joint_position: np.ndarray | None = None  # float64 [J] inside the joint range; joint-space serving only
 
 
 def _observation(request: Mapping[str, Any]) -> dict[str, Any]:
@@ -139,6 +149,49 @@ def _check_pose(state: np.ndarray) -> None:
         )
 
 
+def _float_array(name: str, value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
+    where = f"observation/{name}"
+    if isinstance(value, np.generic):
+        value = np.asarray(value)
+    elif isinstance(value, (float, int)) and not isinstance(value, bool) and shape == ():
+        value = np.asarray(value, dtype=np.float64)
+    if not isinstance(value, np.ndarray) or value.dtype.kind != "f":
+        raise RequestError(f"{where}: expected a float {list(shape)} numpy array ({what}), got {brief(value)}")
+    if value.size == 1 and shape == ():
+        value = value.reshape(())
+    if value.shape != shape:
+        raise RequestError(f"{where}: expected shape {list(shape)} ({what}), got {list(value.shape)}")
+    bad = ~np.isfinite(np.atleast_1d(value))
+    if bad.any():
+        raise RequestError(f"{where}: non-finite value at index {int(np.argmax(bad))}")
+    return value.astype(np.float64)
+
+
+def _joint_state(obs: Mapping[str, Any], arm: Arm) -> tuple[np.ndarray, np.ndarray]:
+    """(joint positions [J] clipped into the range, the 10-D state by forward kinematics)."""
+    names = arm.limits.names
+    for key in ("joint_position", "gripper"):
+        if key not in obs:
+            raise RequestError(
+                f"observation: missing key {key!r} (this server runs in joint space: joint_position float "
+                f"[{len(names)}] for {', '.join(names)}, and gripper, 1 = open)"
+            )
+    q_J = _float_array("joint_position", obs["joint_position"], (len(names),), ", ".join(names))
+    gripper = float(_float_array("gripper", obs["gripper"], (), "1 = open, 0 = closed"))
+    tol = arm.cfg.joint_limit_tolerance
+    far = (q_J < arm.limits.lower - tol) | (q_J > arm.limits.upper + tol)
+    if far.any():
+        j = int(np.argmax(far))
+        raise RequestError(
+            f"observation/joint_position: joint {names[j]!r} at {q_J[j]:.4f} is outside its range "
+            f"[{arm.limits.lower[j]:.4f}, {arm.limits.upper[j]:.4f}] by more than {tol:g}"
+        )
+    if not -GRIPPER_TOLERANCE <= gripper <= 1 + GRIPPER_TOLERANCE:
+        raise RequestError(f"observation/gripper: {gripper:.4g} is outside [0, 1] (1 = open, 0 = closed)")
+    q_J = arm.clip_start(q_J)
+    return q_J, arm.state(q_J, gripper)
+
+
 def _prompt(request: Mapping[str, Any]) -> str:
     found = _first(request, ("prompt", "instruction"))
     if found is None:
@@ -175,8 +228,9 @@ def _optional(request: Mapping[str, Any], name: str, kind: type) -> Any:
     return value
 
 
-def parse_request(request: Any, *, default_frame: str = "base") -> Query:
-    """The checked Query; RequestError names the key and what was expected."""
+def parse_request(request: Any, *, default_frame: str = "base", arm: Arm | None = None) -> Query:
+    """The checked Query; RequestError names the key and what was expected. arm: joint-space serving (the state
+    comes from the observation's joint_position and gripper)."""
     if not isinstance(request, Mapping):
         raise RequestError(f"expected a map (msgpack dict) as the request, got {type(request).__name__}")
     obs = _observation(request)
@@ -184,12 +238,17 @@ def parse_request(request: Any, *, default_frame: str = "base") -> Query:
     if primary is None:
         raise RequestError(f"observation: missing the primary camera image (one of {', '.join(PRIMARY_KEYS)})")
     wrist = _first(obs, WRIST_KEYS)
-    if "state" not in obs:
+    if arm is not None:
+        joint_position, state = _joint_state(obs, arm)
+    elif "state" not in obs:
         raise RequestError(f"observation: missing key 'state' (float [{STATE_DIM}]: xyz, rot6d columns, gripper)")
+    else:
+        joint_position, state = None, _state(obs["state"])
     return Query(
         image_primary=_image(*primary),
         image_wrist=None if wrist is None or wrist[1] is None else _image(*wrist),
-        state=_state(obs["state"]),
+        state=state,
+        joint_position=joint_position,
         prompt=_prompt(request),
         frame=_frame(request, default_frame),
         noise_seed=_optional(request, "noise_seed", int),
@@ -229,4 +288,9 @@ def example_request(metadata: Mapping[str, Any], *, seed: int = 0) -> dict[str, 
     size = int(metadata.get("image_size", 224))
     rng = np.random.default_rng(seed)
     images = rng.integers(0, 256, (2, size, size, 3), dtype=np.uint8)
-    return make_request(images[0], images[1], EXAMPLE_STATE, "pick up the red cube", noise_seed=seed)
+    request = make_request(images[0], images[1], EXAMPLE_STATE, "pick up the red cube", noise_seed=seed)
+    robot = metadata.get("robot")
+    if robot is not None:  # a joint-space server: its example joint state, gripper open
+        request["observation"]["joint_position"] = np.asarray(robot["example_joint_position"], dtype=np.float32)
+        request["observation"]["gripper"] = 1.0
+    return request

@@ -18,6 +18,12 @@ a_k = [dp / pos_scale, rotvec / rot_scale, gripper] per step, the rotation turni
 in the same terms: `apply_safety_per_step` composes it into the cumulative form from the current pose, applies
 the checks above, and turns what was clipped back into per-step commands.
 
+A joint-position chunk (serve.robot, lap/serve/ik.py) gets two more checks, `apply_joint_safety`, after the
+end-effector checks above and the inverse kinematics: each target inside the joint range [lower, upper], and each
+step |q_k - q_{k-1}| <= max_step per joint (q_{-1} the request's joint state: the velocity limit over one control
+step). Clip mode clips into the range, then rate-limits from the previous clipped target (the range is a box, so
+the targets stay in it); reject mode raises at the first violation.
+
 Legend: H chunk length.
 """
 
@@ -37,6 +43,7 @@ from lap.language_action.geometry import (
     rot6d_to_matrix,
     transpose33,
 )
+from lap.serve.ik import JointLimits
 from lap.serve.protocol import UnsafeActionError
 
 _TOLERANCE = 1e-6
@@ -51,6 +58,17 @@ class SafetyReport:
     translation: int = 0
     rotation: int = 0
     gripper: int = 0
+
+    def to_dict(self) -> dict[str, int]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class JointSafetyReport:
+    """How many actions of a joint-target chunk the range and velocity checks changed (clip mode)."""
+
+    joint_position: int = 0
+    joint_velocity: int = 0
 
     def to_dict(self) -> dict[str, int]:
         return dataclasses.asdict(self)
@@ -182,3 +200,49 @@ def apply_safety_per_step(
     prev_H33 = np.concatenate([R0[None], R_H33[:-1]])
     rotvec_H3 = matrix_to_axis_angle(R_H33 @ transpose33(prev_H33)) / rot_scale
     return np.concatenate([dp_H3, rotvec_H3, safe[:, 6:]], axis=1), report
+
+
+def _joint_range(q_HJ: np.ndarray, lower: np.ndarray, upper: np.ndarray, names: tuple[str, ...], mode: str) -> int:
+    """Targets outside [lower, upper] (with _TOLERANCE slack): their count; raises in reject mode."""
+    slack = _TOLERANCE * np.maximum(1.0, np.abs(np.where(np.isfinite(upper - lower), upper - lower, 1.0)))
+    outside_HJ = (q_HJ < lower - slack) | (q_HJ > upper + slack)
+    if outside_HJ.any() and mode == "reject":
+        k, j = (int(i) for i in np.argwhere(outside_HJ)[0])
+        raise UnsafeActionError(
+            f"action {k}: joint {names[j]!r} target {q_HJ[k, j]:.4f} lies outside its range "
+            f"[{lower[j]:.4f}, {upper[j]:.4f}]"
+        )
+    return int(outside_HJ.any(axis=1).sum())
+
+
+def _rate_limit_joints(
+    q_HJ: np.ndarray, q0_J: np.ndarray, max_step_J: np.ndarray, names: tuple[str, ...], mode: str
+) -> tuple[np.ndarray, int]:
+    out, prev, clipped = np.empty_like(q_HJ), q0_J, 0
+    for k, want in enumerate(q_HJ):
+        step = want - prev
+        over = np.abs(step) > max_step_J * (1 + _TOLERANCE)
+        if over.any():
+            if mode == "reject":
+                j = int(np.argmax(over))
+                raise UnsafeActionError(
+                    f"action {k}: joint {names[j]!r} step {step[j]:.4f} exceeds its velocity limit per control "
+                    f"step {max_step_J[j]:.4f}"
+                )
+            want, clipped = prev + np.clip(step, -max_step_J, max_step_J), clipped + 1
+        out[k] = prev = want
+    return out, clipped
+
+
+def apply_joint_safety(
+    joints_HJ: np.ndarray, q0_J: np.ndarray, limits: JointLimits, cfg: SafetyConfig
+) -> tuple[np.ndarray, JointSafetyReport]:
+    """Joint targets that may be sent (float64 [H, J]) and how many actions the range and velocity checks changed
+    (module docstring). q0_J: the request's joint state."""
+    q_HJ = check_finite(joints_HJ, "joint actions")
+    if q_HJ.ndim != 2 or q_HJ.shape[1] != len(limits.names):
+        raise UnsafeActionError(f"joint actions: expected shape [H, {len(limits.names)}], got {list(q_HJ.shape)}")
+    n_range = _joint_range(q_HJ, limits.lower, limits.upper, limits.names, cfg.mode)
+    q_HJ = np.clip(q_HJ, limits.lower, limits.upper)
+    q_HJ, n_step = _rate_limit_joints(q_HJ, check_finite(q0_J, "joint state"), limits.max_step, limits.names, cfg.mode)
+    return q_HJ, JointSafetyReport(joint_position=n_range, joint_velocity=n_step)

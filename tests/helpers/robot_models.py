@@ -53,3 +53,47 @@ def write_arm6(path: Path, prefix: str = "") -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(arm6_urdf(prefix))
     return path
+
+
+SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
+"""The arm joints of an SO-101-like 5-DoF arm (its sixth joint, `gripper`, opens the jaw and is not IK's)."""
+SO101_TOOL = "gripper_frame"
+"""A fixed frame between the jaws: the tool point the policy moves."""
+# (name, parent link, child link, origin xyz, axis, lower, upper): ~0.35 m reach, SO-101-like ranges (rad).
+_SO101 = (
+    ("shoulder_pan", "base", "shoulder", (0.0, 0.0, 0.06), (0, 0, 1), -1.92, 1.92),
+    ("shoulder_lift", "shoulder", "upper_arm", (0.0, 0.0, 0.05), (0, 1, 0), -1.75, 1.75),
+    ("elbow_flex", "upper_arm", "lower_arm", (0.03, 0.0, 0.11), (0, 1, 0), -1.69, 1.69),
+    ("wrist_flex", "lower_arm", "wrist", (0.13, 0.0, 0.0), (0, 1, 0), -1.66, 1.66),
+    ("wrist_roll", "wrist", "gripper_link", (0.05, 0.0, 0.0), (1, 0, 0), -2.74, 2.84),
+    ("gripper", "gripper_link", "jaw", (0.02, 0.0, -0.02), (0, 1, 0), -0.17, 1.75),
+)
+
+
+def so101_urdf(mounted: bool = False) -> str:
+    """An SO-101-like arm as URDF (mesh visuals whose files do not exist), with a fixed tool frame. mounted: its
+    base sits on a `table` link, shifted and turned, so the base frame is not the world frame."""
+    links = [_link("base", True)] + [_link(child, True) for _, _, child, *_ in _SO101]
+    if mounted:
+        links.insert(0, _link("table", False))
+    joints = [
+        f'  <joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
+        f'<origin xyz="{" ".join(map(str, xyz))}" rpy="0 0 0"/><axis xyz="{" ".join(map(str, axis))}"/>'
+        f'<limit lower="{lo}" upper="{hi}" effort="3" velocity="5"/></joint>'
+        for name, parent, child, xyz, axis, lo, hi in _SO101
+    ]
+    if mounted:
+        joints.insert(0, '  <joint name="mount" type="fixed"><parent link="table"/><child link="base"/>'
+                         '<origin xyz="0.3 -0.2 0.75" rpy="0.1 -0.2 2.0"/></joint>')  # fmt: skip
+    links.append(_link(SO101_TOOL, False))
+    joints.append(
+        f'  <joint name="gripper_frame_joint" type="fixed"><parent link="gripper_link"/><child link="{SO101_TOOL}"/>'
+        '<origin xyz="0.07 0 0" rpy="0 0 0"/></joint>'
+    )
+    return '<?xml version="1.0"?>\n<robot name="so101_like">\n' + "\n".join(links + joints) + "\n</robot>\n"
+
+
+def write_so101(path: Path, mounted: bool = False) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(so101_urdf(mounted))
+    return path
