@@ -402,6 +402,7 @@ finetune:
   language_loss_weight: 0.4     # paper: lambda 0.4 for fine-tuning
   data_dir: outputs/finetune/data
   out_dir: outputs/finetune
+  lora: null                    # {rank, alpha, target_modules, dropout}: LoRA adapters only (docs/training.md)
 
 sweep:
   grid: baseline                # baseline | pi05_fast | size | paper-baseline | paper-pi05_fast

@@ -340,6 +340,15 @@ def convert_cmd(
 )
 @click.option("--gpu-gib", type=float, default=None, help="Device memory for `fits` (default: an 80 GB H100).")
 @click.option(
+    "--lora-rank",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Plan a LoRA fine-tune of this rank (adapters train, the base is frozen; default: a full one).",
+)
+@click.option("--lora-targets", default=None, help="Comma-separated nn.Linear names (default: finetune.lora's).")
+@click.option("--frozen-dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True,
+              help="With --lora-rank: the frozen base weights' dtype.")  # fmt: skip
+@click.option(
     "--json",
     "json_path",
     type=click.Path(dir_okay=False, path_type=Path),
@@ -348,8 +357,8 @@ def convert_cmd(
 )
 def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: int, micro_batches: tuple[int, ...],
              global_batch: int | None, dtype: str, recompute: str, attention: str, text_tokens: int | None,
-             answer_tokens: int | None, unsharded_accumulation: bool, gpu_gib: float | None,
-             json_path: Path | None) -> None:  # fmt: skip
+             answer_tokens: int | None, unsharded_accumulation: bool, gpu_gib: float | None, lora_rank: int | None,
+             lora_targets: str | None, frozen_dtype: str, json_path: Path | None) -> None:  # fmt: skip
     """Peak memory per rank of one training step of each PRESET (fake tensors, fake process group) and its FLOPs."""
     import json
 
@@ -358,6 +367,7 @@ def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: 
     checkpointing = {"off": (False,), "on": (True,), "both": (False, True)}[recompute]
     results = []
     try:
+        lora = _plan_lora(lora_rank, lora_targets)
         for preset in presets:
             for micro in micro_batches:
                 for ac in checkpointing:
@@ -366,6 +376,7 @@ def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: 
                         micro_batches=plan.accumulation(global_batch, micro, world_size), dtype=dtype,
                         activation_checkpointing=ac, attention=attention, text_tokens=text_tokens,
                         answer_tokens=answer_tokens, fsdp_reduce_every_micro_batch=not unsharded_accumulation,
+                        lora=lora, frozen_dtype=frozen_dtype,
                     )  # fmt: skip
                     results.append(plan.plan_step(spec))
     except ValueError as exc:
@@ -375,6 +386,46 @@ def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: 
     click.echo(plan.format_table(results, capacity))
     if json_path is not None:
         json_path.write_text(json.dumps([r.to_dict() for r in results], indent=1))
+
+
+@main.group("lora")
+def lora_group() -> None:
+    """LoRA fine-tunes: merge a run's adapters into a plain checkpoint (docs/training.md, "LoRA")."""
+
+
+@lora_group.command("merge")
+@click.argument("checkpoint_dir", metavar="CHECKPOINT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+def lora_merge_cmd(checkpoint_dir: Path, out: Path) -> None:
+    """Write OUT: CHECKPOINT (a finetune.lora run's) with its adapters merged into the base weights, a plain
+    checkpoint that `lap serve`, the evaluation and fine-tuning load like any other."""
+    from lap.train.lora import merge_checkpoint
+
+    try:
+        merge_checkpoint(checkpoint_dir, out)
+    except ValueError as exc:
+        click.echo(str(exc), err=True)
+        sys.exit(2)
+    click.echo(f"merged {checkpoint_dir} -> {out}")
+
+
+def _plan_lora(rank: int | None, targets: str | None) -> Any:
+    """`lap plan`'s LoRA section (None without --lora-rank); its rank and targets validated as params.yaml's."""
+    from pydantic import ValidationError
+
+    from lap.config import LoraConfig
+
+    if rank is None:
+        if targets is not None:
+            raise ValueError("--lora-targets needs --lora-rank")
+        return None
+    fields: dict[str, Any] = {"rank": rank}
+    if targets is not None:
+        fields["target_modules"] = tuple(t.strip() for t in targets.split(",") if t.strip())
+    try:
+        return LoraConfig(**fields)
+    except ValidationError as exc:
+        raise ValueError(f"--lora-rank / --lora-targets: {exc}") from None
 
 
 # -- data: inspect a dataset directory, fetch the sources ------------------------------------------------

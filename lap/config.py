@@ -633,6 +633,28 @@ class PretrainSeedsConfig(Section):
         return self
 
 
+class LoraConfig(Section):
+    """LoRA fine-tuning (peft): low-rank adapters on the named nn.Linear layers, the base weights frozen."""
+
+    rank: int = Field(16, ge=1)
+    """r: the adapters' inner dimension (rank * (in + out) parameters per targeted Linear)."""
+    alpha: float = Field(16.0, gt=0)
+    """The adapters' update is scaled by alpha / rank."""
+    target_modules: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+    """Names of the nn.Linear layers that get adapters (the last part of the module name: the attention and MLP
+    projections of the VLM, the action expert and the vision tower); the model's names are checked when the
+    fine-tune starts (lap.train.lora.check_targets)."""
+    dropout: float = Field(0.0, ge=0, lt=1)
+    """Dropout on the adapters' input during training."""
+
+    @field_validator("target_modules")
+    @classmethod
+    def _some_targets(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if not value:
+            raise ValueError("target_modules must name at least one nn.Linear layer (e.g. q_proj)")
+        return value
+
+
 class FinetuneConfig(TrainConfig):
     """The finetune stage: a pre-trained checkpoint on a held-out embodiment with N demonstrations."""
 
@@ -668,6 +690,8 @@ class FinetuneConfig(TrainConfig):
     """Fine-tuning shards per (embodiment, episodes): <data_dir>/<embodiment>-<n>/ (written by the stage)."""
     out_dir: str = "outputs/finetune"
     """One <method>-<embodiment>-<n>.json per run."""
+    lora: LoraConfig | None = None
+    """LoRA fine-tuning: train only low-rank adapters (docs/training.md, "LoRA"). None: full fine-tune."""
 
     _ema_check = model_validator(mode="after")(_ema_fits_the_run)
 

@@ -53,9 +53,14 @@ def finetune_job(
     model = derive(pretrained.model, language_loss_weight=cfg.language_loss_weight)
     train = cfg.model_copy(update={"shards_dir": str(data_dir), "tokenizer_dir": str(checkpoint / TOKENIZER)})
     tags = {"embodiment": embodiment, "num_episodes": str(num_episodes), "pretrained_run_key": pretrained.run_key}
+    if cfg.lora is not None:  # before any training: the targets must be Linear layers of this model
+        from lap.model.vla import build_model
+        from lap.train.lora import check_targets
+
+        check_targets(build_model(model, device="meta"), cfg.lora)
     return make_job(
         params, train, model, stage="finetune", method=pretrained.method, base_dir=base,
-        init_checkpoint=str(checkpoint), tags=tags, language_action=lang,
+        init_checkpoint=str(checkpoint), tags=tags, language_action=lang, lora=cfg.lora,
     )  # fmt: skip
 
 

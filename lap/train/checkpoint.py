@@ -13,6 +13,8 @@ Layout of a checkpoint directory (format lap.checkpoint/1):
     norm_stats.json         normalization statistics the data was normalized with
     tokenizer/              the text tokenizer
     fast_tokenizer/         the FAST tokenizer (pi05_fast only)
+    adapter.safetensors     LoRA runs only: the adapters of model.safetensors alone, and adapter_config.json
+                            (the run's lora section); `lap lora merge` makes a plain checkpoint of it
 
 `load_policy` reads only the safetensors, JSON, YAML and tokenizer files (no pickle). The DCP state
 (whose `.metadata` PyTorch pickles, and whose non-tensor entries it torch.saves) is read by `restore` through
@@ -64,6 +66,8 @@ CONFIG = "config.yaml"
 NORM_STATS = "norm_stats.json"
 TOKENIZER = "tokenizer"
 FAST_TOKENIZER = "fast_tokenizer"
+ADAPTER = "adapter.safetensors"
+ADAPTER_CONFIG = "adapter_config.json"
 POLICY_FILES = (WEIGHTS, RAW_WEIGHTS, TRAINER_STATE, CONFIG, NORM_STATS, TOKENIZER, FAST_TOKENIZER)
 """What inference needs (the MLflow artifact); TRAIN_STATE is only for resuming."""
 
@@ -170,11 +174,25 @@ def save(
         save_file(_contiguous(weights), str(directory / WEIGHTS), metadata={"weights": "raw"})
     state = dataclasses.replace(state, rng=rngs, world_size=runtime.world_size, ema=ema is not None)
     (directory / TRAINER_STATE).write_text(json.dumps(dataclasses.asdict(state), indent=1))
-    (directory / CONFIG).write_text(yaml.safe_dump(job.to_config(), sort_keys=False))
+    write_config(job, directory)
+    if job.lora is not None:
+        _save_adapter(ema_weights if ema_weights is not None else weights, job, directory)
     shutil.copyfile(norm_stats_path, directory / NORM_STATS)
     _save_tokenizer(tokenizer, directory / TOKENIZER)
     if fast_tokenizer is not None:
         fast_tokenizer.save(directory / FAST_TOKENIZER)
+
+
+def write_config(job: TrainJob, directory: Path) -> None:
+    (directory / CONFIG).write_text(yaml.safe_dump(job.to_config(), sort_keys=False))
+
+
+def _save_adapter(weights: dict[str, torch.Tensor], job: TrainJob, directory: Path) -> None:
+    """The LoRA adapters (the inference ones: EMA when on) and the lora section, next to the full weights."""
+    assert job.lora is not None
+    adapters = {k: v for k, v in weights.items() if ".lora_" in k}
+    save_file(_contiguous(adapters), str(directory / ADAPTER), metadata={"lora": job.lora.model_dump_json()})
+    (directory / ADAPTER_CONFIG).write_text(job.lora.model_dump_json(indent=1))
 
 
 def _train_state(module: nn.Module, optimizer: Any, ema: Any) -> dict[str, Any]:
@@ -474,6 +492,11 @@ def load_policy(ckpt_dir: str | Path, *, use_ema: bool = True, device: str | tor
 
     ckpt_dir = Path(ckpt_dir)
     job = read_config(ckpt_dir)
+    if job.lora is not None:
+        raise ValueError(
+            f"{ckpt_dir}: a LoRA checkpoint (base weights and adapters apart); merge it first: "
+            f"lap lora merge {ckpt_dir} OUT_DIR, then load OUT_DIR"
+        )
     state = TrainerState.read(ckpt_dir)
     weights = ckpt_dir / (WEIGHTS if use_ema or not state.ema else RAW_WEIGHTS)
     if not weights.is_file():

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict
 from lap.config import (
     LanguageActionConfig,
     LoaderConfig,
+    LoraConfig,
     ModelConfig,
     ModelVariant,
     Params,
@@ -53,6 +54,8 @@ class TrainJob(BaseModel):
     tracking: TrackingConfig
     init_checkpoint: str | None = None
     """Checkpoint whose inference weights initialize the model (fine-tuning), or None."""
+    lora: LoraConfig | None = None
+    """LoRA fine-tuning: adapters on these layers, the base frozen (lap.train.lora). None: every weight trains."""
     base_dir: str
     """The driver's working directory (the tracking store and relative paths were resolved against it)."""
     tags: dict[str, str] = {}
@@ -160,6 +163,7 @@ def make_job(
     init_checkpoint: str | None = None,
     tags: dict[str, str] | None = None,
     language_action: LanguageActionConfig | None = None,
+    lora: LoraConfig | None = None,
 ) -> TrainJob:
     """The resolved job of a run (driver side): paths absolute, vocabulary matched, tracking URI fixed.
 
@@ -189,7 +193,8 @@ def make_job(
     if run_key is None:
         manifest = Path(train.shards_dir) / "manifest.json"
         data_id = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else "no-manifest"
-        config_id = fingerprint(model, train, params.loader, lang, data_id, init_checkpoint)
+        lora_id = [] if lora is None else [lora]  # a full fine-tune keeps the run key it always had
+        config_id = fingerprint(model, train, params.loader, lang, data_id, init_checkpoint, *lora_id)
         run_key = f"{stage}-{method}-{model.preset or 'custom'}-{config_id}"
     return TrainJob(
         stage=stage,
@@ -201,6 +206,7 @@ def make_job(
         language_action=lang,
         tracking=tracking,
         init_checkpoint=init_checkpoint,
+        lora=lora,
         base_dir=str(base),
         tags=dict(tags or {}),
     )

@@ -89,6 +89,13 @@ def build_run(job: TrainJob, assets: inputs.Assets, runtime: parallel.Runtime) -
         log.info("initialized from %s", job.init_checkpoint)
     elif job.train.vlm_weights:
         load_vlm_weights(model, job.train.vlm_weights)
+    if job.lora is not None:
+        from lap.train import lora  # peft is imported only by LoRA runs
+
+        lora.apply_lora(model, job.lora)
+        log.info(
+            "LoRA %s: %d adapter parameters train, the rest is frozen", job.lora, lora.num_adapter_parameters(model)
+        )
     module = parallel.wrap(model, job.train.parallel, runtime)
     optimizer = build_optimizer(module, job.train.optim)
     scheduler = build_scheduler(optimizer, job.train.optim, job.train.num_steps)

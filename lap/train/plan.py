@@ -25,6 +25,10 @@ log-sum-exp, as CUDA's fused kernels (flash, memory-efficient, cuDNN) do. `atten
 the math kernel, which also saves the softmax probabilities [B, heads, queries, keys] of every layer:
 the difference between the two plans is what depends on the kernel.
 
+LoRA (`StepSpec.lora`): the model is the one lap.train.lora trains, peft's adapters on the targeted nn.Linear
+layers (float32) and the base frozen (no gradients, no AdamW state, no EMA), stored in `frozen_dtype`. Such a
+plan is labelled "planned, not verified" in the table: only the CPU presets' LoRA steps were measured.
+
 `measure_step` runs the same two steps with real tensors on CPU and reads the peak from a different
 source, the profiler's allocation events; tests/unit/test_train_plan.py holds the two within 10%.
 
@@ -43,7 +47,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from lap.config import EmaConfig, ModelConfig, OptimConfig, ParallelConfig
+from lap.config import EmaConfig, LoraConfig, ModelConfig, OptimConfig, ParallelConfig
 from lap.methods import registry as methods
 from lap.model.config import derive, get_preset
 from lap.model.losses import answer_rows
@@ -91,6 +95,11 @@ class StepSpec:
     ema: bool = True
     reshard_after_forward: bool = True
     fsdp_reduce_every_micro_batch: bool = True
+    lora: LoraConfig | None = None
+    """A LoRA fine-tune (lap.train.lora): adapters on lora.target_modules train (float32, with AdamW's state and the
+    EMA), the base is frozen (no gradients, no optimizer state). None: every weight trains."""
+    frozen_dtype: Literal["float32", "bfloat16"] = "float32"
+    """With lora: the dtype the frozen base weights are stored in (bfloat16 halves them; the adapters stay float32)."""
 
     def __post_init__(self) -> None:
         if self.strategy == "none" and self.world_size != 1:
@@ -99,6 +108,8 @@ class StepSpec:
             raise ValueError("world_size, micro_batch and micro_batches must be positive")
         if self.answer_tokens is not None and not 0 <= self.answer_tokens <= self.num_text_tokens - 1:
             raise ValueError(f"answer_tokens {self.answer_tokens} must lie in [0, {self.num_text_tokens - 1}]")
+        if self.frozen_dtype != "float32" and (self.lora is None or self.strategy == "fsdp2"):
+            raise ValueError(f"frozen_dtype {self.frozen_dtype}: only with lora, and strategy none or ddp")
 
     @property
     def model(self) -> ModelConfig:
@@ -142,6 +153,8 @@ class StepMemory:
     attention_kernels: tuple[str, ...]
     """The attention ops the step dispatched."""
     seconds: float
+    num_trainable_parameters: int | None = None
+    """Parameters the optimizer updates (with lora: the adapters'; None: every parameter)."""
 
     @property
     def flops_per_step(self) -> float:
@@ -153,7 +166,10 @@ class StepMemory:
         return self.peak_bytes <= (1 - margin) * capacity_bytes
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self) | {"flops_per_step": self.flops_per_step}
+        out = dataclasses.asdict(self) | {"flops_per_step": self.flops_per_step}
+        lora = self.spec.lora
+        out["spec"]["lora"] = None if lora is None else lora.model_dump(mode="json")
+        return out
 
 
 # -- the step --------------------------------------------------------------------------------------------
@@ -223,12 +239,35 @@ def run_steps(
 
 def _build(spec: StepSpec, runtime: parallel.Runtime, mesh: Any) -> tuple[LapModel, nn.Module, Any, Ema | None]:
     torch.manual_seed(0)
-    model = build_model(spec.model, device="cpu")
+    model = build_model(spec.model, device="cpu") if spec.lora is None else _lora_model(spec)
     kind = "none" if spec.strategy == "ddp" and not runtime.distributed else spec.strategy  # see plan_step: ddp
     module = parallel.wrap(model, spec.parallel, runtime, mesh=mesh, kind=kind)
     optimizer = build_optimizer(module, OptimConfig())
     ema = Ema(model.named_parameters(), EmaConfig(decay=0.999, start_step=0), 2) if spec.ema else None
     return model, module, optimizer, ema
+
+
+def _lora_model(spec: StepSpec) -> LapModel:
+    """The model with spec.lora's adapters (float32), its frozen base weights in spec.frozen_dtype.
+
+    peft moves each new adapter to its base layer's device (Module.to), which cannot swap fake tensors; so the
+    adapters are put on a meta-device model outside fake mode, and the whole is then made on CPU (to_empty:
+    fake tensors under plan_step, real ones under measure_step) and initialized as build_model initializes."""
+    from torch._subclasses.fake_tensor import unset_fake_temporarily
+
+    from lap.train import lora
+
+    assert spec.lora is not None
+    with unset_fake_temporarily():
+        model = lora.apply_lora(build_model(spec.model, device="meta"), spec.lora)
+    model.to_empty(device="cpu")
+    model.reset_parameters()
+    dtype = getattr(torch, spec.frozen_dtype)
+    with torch.no_grad():
+        for param in model.parameters():
+            if not param.requires_grad and param.dtype != dtype:
+                param.data = param.data.to(dtype)
+    return model
 
 
 # -- under fake tensors ----------------------------------------------------------------------------------
@@ -278,6 +317,7 @@ def plan_step(spec: StepSpec) -> StepMemory:
         recompute_flops_per_sample=_flops(spec)[1],
         attention_kernels=tuple(sorted(kernels.ops)),
         seconds=round(time.perf_counter() - started, 2),
+        num_trainable_parameters=None if spec.lora is None else _num_trainable(spec),
     )
 
 
@@ -356,7 +396,21 @@ def _tracker(module: nn.Module, optimizer: torch.optim.Optimizer, spec: StepSpec
         tracker = MemTracker()
         tracker.track_external(module, optimizer)
     tracker._update_peak_stats = types.MethodType(_global_peak_only, tracker)
+    _no_grad_hooks_on_frozen(tracker, module)
     return tracker
+
+
+class _NoHook:
+    def remove(self) -> None:
+        pass
+
+
+def _no_grad_hooks_on_frozen(tracker: Any, module: nn.Module) -> None:
+    """MemTracker (torch 2.13) registers a gradient hook on every parameter of a module it enters, which raises
+    for a frozen one (LoRA's base): mark those as hooked already (with handles that remove nothing)."""
+    for param in module.parameters():
+        if not param.requires_grad:
+            tracker._param_to_grad_hook_handles[param] = (_NoHook(), _NoHook())
 
 
 def _global_peak_only(tracker: Any, peak_state: Any) -> None:
@@ -408,6 +462,14 @@ def _nbytes(tensors: Sequence[torch.Tensor]) -> int:
 
     local = [t.to_local() if isinstance(t, DTensor) else t for t in tensors]
     return sum(t.untyped_storage().nbytes() for t in local)
+
+
+def _num_trainable(spec: StepSpec) -> int:
+    """The adapters' parameters: rank * (in + out) per targeted nn.Linear."""
+    from lap.train import lora
+
+    assert spec.lora is not None
+    return lora.num_adapter_parameters(lora.apply_lora(build_model(spec.model, device="meta"), spec.lora))
 
 
 def _num_parameters(cfg: ModelConfig) -> int:
@@ -529,7 +591,8 @@ def format_table(plans: Sequence[StepMemory], capacity_bytes: float = H100_80GB_
     ]
     for m in plans:
         s = m.spec
-        row = f"{s.preset:<16}{s.strategy:>9}{s.world_size:>6}{s.micro_batch:>6}{s.micro_batches:>6}"
+        name = s.preset if s.lora is None else f"{s.preset}+lora{s.lora.rank}"
+        row = f"{name:<16}{s.strategy:>9}{s.world_size:>6}{s.micro_batch:>6}{s.micro_batches:>6}"
         row += f"{'on' if s.activation_checkpointing else 'off':>4}{s.attention:>6}{m.peak_bytes / 2**30:>9.2f}"
         row += "".join(f"{m.parts[p] / 2**30:>8.2f}" for p in PARTS)
         tflop = (m.flops_per_step + m.recompute_flops_per_sample * s.micro_batch * s.micro_batches) / 1e12
@@ -538,4 +601,19 @@ def format_table(plans: Sequence[StepMemory], capacity_bytes: float = H100_80GB_
         "GiB per rank at the step's peak (FakeTensorMode + torch's memory trackers); TFLOP: this rank's micro-batches"
         f" per step, recompute included; fits: peak <= {1 - margin:.0%} of {capacity_bytes / 2**30:.1f} GiB"
     )
+    for m in plans:
+        if m.spec.lora is not None:
+            lines.append(_lora_note(m))
+            break
     return "\n".join(lines)
+
+
+def _lora_note(m: StepMemory) -> str:
+    """The +lora rows: what trains, and that a GPU has not measured them (the CPU presets' plans were)."""
+    s = m.spec
+    assert s.lora is not None
+    return (
+        f"+loraR: LoRA rank R on {','.join(s.lora.target_modules)} ({m.num_trainable_parameters:,} adapter parameters,"
+        f" float32 with AdamW state and EMA), base frozen in {s.frozen_dtype}: planned, not verified on a GPU"
+        " (the plan matches the profiled CPU step of the tiny preset; TFLOP counts a full fine-tune's backward)"
+    )

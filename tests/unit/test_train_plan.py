@@ -13,6 +13,7 @@ import torch
 import torch.multiprocessing as mp
 from click.testing import CliRunner
 
+from lap.config import LoraConfig
 from lap.model import build_model
 from lap.train.plan import StepSpec, measure_step, plan_step
 
@@ -40,6 +41,29 @@ def test_plan_matches_the_profiled_real_step(preset, recompute):
 def test_plan_matches_the_profiled_real_step_for_every_cpu_preset(preset, recompute):
     spec = StepSpec(preset=preset, activation_checkpointing=recompute, micro_batches=2, **SMALL)
     _check(spec, measure_step(spec).peak_bytes)
+
+
+@pytest.mark.parametrize("recompute", [False, True])
+def test_lora_plan_matches_the_profiled_real_step(recompute):
+    """A LoRA fine-tune: the base frozen (no gradients, no optimizer state), adapters of rank 4 and their state."""
+    spec = StepSpec(preset="tiny", activation_checkpointing=recompute, lora=LoraConfig(rank=4), **SMALL)
+    _check(spec, measure_step(spec).peak_bytes)
+    plan, full = plan_step(spec), plan_step(dataclasses.replace(spec, lora=None))
+    assert plan.num_trainable_parameters == sum(
+        4 * (m.in_features + m.out_features)
+        for name, m in build_model("tiny", device="meta").named_modules()
+        if isinstance(m, torch.nn.Linear) and name.rsplit(".", 1)[-1] in LoraConfig().target_modules
+    )  # rank * (in + out) per targeted Linear
+    assert plan.parts["optimizer"] == pytest.approx(2 * 4 * plan.num_trainable_parameters, rel=0.01)  # two moments
+    assert plan.peak_bytes < full.peak_bytes
+
+
+def test_lora_plan_keeps_the_frozen_base_in_bfloat16():
+    spec = StepSpec(preset="tiny", lora=LoraConfig(rank=4), **(SMALL | {"dtype": "bfloat16"}))
+    half = plan_step(dataclasses.replace(spec, frozen_dtype="bfloat16"))
+    assert half.parts["parameters"] < 0.6 * plan_step(spec).parts["parameters"]
+    with pytest.raises(ValueError, match="frozen_dtype bfloat16: only with lora"):
+        dataclasses.replace(spec, lora=None, frozen_dtype="bfloat16")
 
 
 def _rank(rank: int, port: int, spec: StepSpec, out: str) -> None:
@@ -111,6 +135,18 @@ def test_plan_cli_prints_the_table_and_json(tmp_path):
     assert result.exit_code == 0, result.output
     assert "tiny" in result.output and "peak GiB" in result.output
     assert '"peak_bytes"' in out.read_text()
+
+
+def test_plan_cli_plans_a_lora_fine_tune(tmp_path):
+    from lap.cli import main
+
+    args = ["plan", "tiny", "--strategy", "none", "--world-size", "1", "--micro-batch", "2", "--dtype", "float32",
+            "--text-tokens", "24", "--answer-tokens", "6", "--lora-rank", "4"]  # fmt: skip
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "tiny+lora4" in result.output and "planned, not verified" in result.output
+    result = CliRunner().invoke(main, args + ["--lora-targets", "q_proj,qkv"])
+    assert result.exit_code == 2 and "target_modules: ['qkv'] name no nn.Linear" in result.output
 
 
 def test_bad_specs_are_refused():
