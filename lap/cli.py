@@ -346,8 +346,9 @@ def convert_cmd(
     help="Plan a LoRA fine-tune of this rank (adapters train, the base is frozen; default: a full one).",
 )
 @click.option("--lora-targets", default=None, help="Comma-separated nn.Linear names (default: finetune.lora's).")
-@click.option("--frozen-dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True,
-              help="With --lora-rank: the frozen base weights' dtype.")  # fmt: skip
+@click.option("--frozen-dtype", type=click.Choice(["float32", "bfloat16"]), default=None,
+              help="With --lora-rank: the frozen base matrices' dtype, finetune.lora.base_dtype (default: its "
+              "default, float32; bfloat16 needs --dtype bfloat16).")  # fmt: skip
 @click.option(
     "--json",
     "json_path",
@@ -358,7 +359,7 @@ def convert_cmd(
 def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: int, micro_batches: tuple[int, ...],
              global_batch: int | None, dtype: str, recompute: str, attention: str, text_tokens: int | None,
              answer_tokens: int | None, unsharded_accumulation: bool, gpu_gib: float | None, lora_rank: int | None,
-             lora_targets: str | None, frozen_dtype: str, json_path: Path | None) -> None:  # fmt: skip
+             lora_targets: str | None, frozen_dtype: str | None, json_path: Path | None) -> None:  # fmt: skip
     """Peak memory per rank of one training step of each PRESET (fake tensors, fake process group) and its FLOPs."""
     import json
 
@@ -367,7 +368,7 @@ def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: 
     checkpointing = {"off": (False,), "on": (True,), "both": (False, True)}[recompute]
     results = []
     try:
-        lora = _plan_lora(lora_rank, lora_targets)
+        lora = _plan_lora(lora_rank, lora_targets, frozen_dtype)
         for preset in presets:
             for micro in micro_batches:
                 for ac in checkpointing:
@@ -376,7 +377,7 @@ def plan_cmd(presets: tuple[str, ...], variant: str, strategy: str, world_size: 
                         micro_batches=plan.accumulation(global_batch, micro, world_size), dtype=dtype,
                         activation_checkpointing=ac, attention=attention, text_tokens=text_tokens,
                         answer_tokens=answer_tokens, fsdp_reduce_every_micro_batch=not unsharded_accumulation,
-                        lora=lora, frozen_dtype=frozen_dtype,
+                        lora=lora,
                     )  # fmt: skip
                     results.append(plan.plan_step(spec))
     except ValueError as exc:
@@ -409,23 +410,26 @@ def lora_merge_cmd(checkpoint_dir: Path, out: Path) -> None:
     click.echo(f"merged {checkpoint_dir} -> {out}")
 
 
-def _plan_lora(rank: int | None, targets: str | None) -> Any:
-    """`lap plan`'s LoRA section (None without --lora-rank); its rank and targets validated as params.yaml's."""
+def _plan_lora(rank: int | None, targets: str | None, base_dtype: str | None = None) -> Any:
+    """`lap plan`'s LoRA section (None without --lora-rank); its rank, targets and base dtype validated as
+    params.yaml's finetune.lora."""
     from pydantic import ValidationError
 
     from lap.config import LoraConfig
 
     if rank is None:
-        if targets is not None:
-            raise ValueError("--lora-targets needs --lora-rank")
+        if targets is not None or base_dtype is not None:
+            raise ValueError("--lora-targets and --frozen-dtype need --lora-rank")
         return None
     fields: dict[str, Any] = {"rank": rank}
     if targets is not None:
         fields["target_modules"] = tuple(t.strip() for t in targets.split(",") if t.strip())
+    if base_dtype is not None:
+        fields["base_dtype"] = base_dtype
     try:
         return LoraConfig(**fields)
     except ValidationError as exc:
-        raise ValueError(f"--lora-rank / --lora-targets: {exc}") from None
+        raise ValueError(f"--lora-rank / --lora-targets / --frozen-dtype: {exc}") from None
 
 
 # -- data: inspect a dataset directory, fetch the sources ------------------------------------------------

@@ -646,6 +646,12 @@ class LoraConfig(Section):
     fine-tune starts (lap.train.lora.check_targets)."""
     dropout: float = Field(0.0, ge=0, lt=1)
     """Dropout on the adapters' input during training."""
+    base_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Storage dtype of the frozen base's matrices (every frozen parameter of 2 or more dims: Linear and embedding
+    weights, conv kernels); its 1-D parameters (norm scales, biases) and the adapters with their optimizer state
+    stay float32. bfloat16 halves the base and runs the forward under bfloat16 autocast (on CPUs without AMX at
+    about 0.27x the float32 speed, hence the default); `lap plan --frozen-dtype` plans the same. A merge writes
+    float32 weights either way (lap.train.lora.merged_weights)."""
 
     @field_validator("target_modules")
     @classmethod

@@ -50,7 +50,9 @@ def finetune_job(
     pretrained = read_config(checkpoint)
     lang = checkpoint_language_action(pretrained, params.language_action, what=f"fine-tuning {checkpoint}")
     cfg = params.finetune
-    model = derive(pretrained.model, language_loss_weight=cfg.language_loss_weight)
+    bf16_base = cfg.lora is not None and cfg.lora.base_dtype == "bfloat16"  # its matmuls run in bfloat16 (lora.py)
+    model = derive(pretrained.model, language_loss_weight=cfg.language_loss_weight,
+                   **({"compute_dtype": "bfloat16"} if bf16_base else {}))  # fmt: skip
     train = cfg.model_copy(update={"shards_dir": str(data_dir), "tokenizer_dir": str(checkpoint / TOKENIZER)})
     tags = {"embodiment": embodiment, "num_episodes": str(num_episodes), "pretrained_run_key": pretrained.run_key}
     if cfg.lora is not None:  # before any training: the targets must be Linear layers of this model

@@ -1,6 +1,7 @@
 """LoRA fine-tuning with peft: low-rank adapters on the model's nn.Linear layers, the base weights frozen.
 
-    apply_lora(model, cfg)          the same LapModel, each targeted nn.Linear replaced by peft's lora.Linear
+    apply_lora(model, cfg)          the same LapModel, each targeted nn.Linear replaced by peft's lora.Linear, the
+                                    frozen base's matrices in cfg.base_dtype
     merge_lora(model)               the same LapModel with every adapter folded into its base weight
     merge_checkpoint(src, out)      a plain checkpoint directory (`lap lora merge`), loaded like any other
 
@@ -13,6 +14,15 @@ Parameter names change only under targeted layers: `<name>.weight` becomes `<nam
 `<name>.lora_A.default.weight` [rank, in] and `<name>.lora_B.default.weight` [out, rank] (B starts at zero, so
 the wrapped model computes what the base does until the first update). A LoRA checkpoint's model.safetensors
 holds these names (what a resume and `merge_checkpoint` read), its adapter.safetensors the adapters alone.
+
+A bfloat16 base (`base_dtype`, for a 3B model on one GPU): every frozen parameter of 2 or more dims (Linear and
+embedding weights, conv kernels) is stored in bfloat16, and the model must compute in bfloat16 (its
+compute_dtype: autocast over every public forward, which the finetune stage sets for such a run), since a float32
+input cannot meet a bfloat16 weight in a matmul. The 1-D parameters (norm scales, biases: under 0.1% of the
+bytes) stay float32, as do the adapters and their AdamW state: autocast casts an adapter to bfloat16 for its
+matmul, its gradient and update are float32. A merge upcasts the base and adds the update in float32 (a bfloat16
+sum would round away most of an update smaller than the base weight's bfloat16 step): merged checkpoints are
+float32.
 """
 
 from __future__ import annotations
@@ -70,14 +80,29 @@ def peft_config(cfg: LoraConfig):  # noqa: ANN201
 
 
 def apply_lora(model: LapModel, cfg: LoraConfig) -> LapModel:
-    """Adapters on the targeted layers, in place (on the base weights' device and dtype); every other parameter
-    frozen, so the optimizer (lap.train.optim.build_optimizer) and the EMA see only the adapters."""
+    """Adapters on the targeted layers, in place (on the base weights' device, float32); every other parameter
+    frozen, so the optimizer (lap.train.optim.build_optimizer) and the EMA see only the adapters, and the frozen
+    matrices stored in cfg.base_dtype (cast_frozen)."""
     peft = _peft()
     check_targets(model, cfg)
+    if cfg.base_dtype == "bfloat16" and model.config.compute_dtype != "bfloat16":
+        raise ValueError(
+            "finetune.lora.base_dtype bfloat16 needs the model's compute_dtype bfloat16 (a float32 matmul cannot "
+            f"read a bfloat16 weight), not {model.config.compute_dtype}"
+        )
     peft.inject_adapter_in_model(peft_config(cfg), model, adapter_name=ADAPTER_NAME)
     for name, param in model.named_parameters():
         param.requires_grad_(ADAPTER_MARK in name)
+    cast_frozen(model, getattr(torch, cfg.base_dtype))
     return model
+
+
+@torch.no_grad()
+def cast_frozen(model: nn.Module, dtype: torch.dtype) -> None:
+    """Store every frozen parameter of 2 or more dims in `dtype` (the 1-D ones, norm scales and biases, stay)."""
+    for param in model.parameters():
+        if not param.requires_grad and param.ndim >= 2 and param.dtype != dtype:
+            param.data = param.data.to(dtype)
 
 
 def is_adapter(name: str) -> bool:
@@ -105,10 +130,11 @@ def merge_lora(model: LapModel) -> LapModel:
 
 
 def merged_weights(job: TrainJob, weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A LoRA run's state dict (base + adapters) as a plain LapModel's (adapters merged)."""
+    """A LoRA run's state dict (base + adapters) as a plain LapModel's (adapters merged), in float32: a bfloat16
+    base is upcast (exactly) before the update is added."""
     assert job.lora is not None
-    model = apply_lora(build_model(job.model, device="cpu"), job.lora)
-    model.load_state_dict(weights, strict=True)
+    model = apply_lora(build_model(job.model, device="cpu"), job.lora.model_copy(update={"base_dtype": "float32"}))
+    model.load_state_dict(weights, strict=True)  # copies each bfloat16 tensor into its float32 parameter
     return {k: v.contiguous() for k, v in merge_lora(model).state_dict().items()}
 
 

@@ -26,7 +26,8 @@ the math kernel, which also saves the softmax probabilities [B, heads, queries, 
 the difference between the two plans is what depends on the kernel.
 
 LoRA (`StepSpec.lora`): the model is the one lap.train.lora trains, peft's adapters on the targeted nn.Linear
-layers (float32) and the base frozen (no gradients, no AdamW state, no EMA), stored in `frozen_dtype`. Such a
+layers (float32) and the base frozen (no gradients, no AdamW state, no EMA), its matrices stored in
+`lora.base_dtype` as training stores them (lap.train.lora.cast_frozen: 1-D parameters stay float32). Such a
 plan is labelled "planned, not verified" in the table: only the CPU presets' LoRA steps were measured.
 
 `measure_step` runs the same two steps with real tensors on CPU and reads the peak from a different
@@ -97,9 +98,8 @@ class StepSpec:
     fsdp_reduce_every_micro_batch: bool = True
     lora: LoraConfig | None = None
     """A LoRA fine-tune (lap.train.lora): adapters on lora.target_modules train (float32, with AdamW's state and the
-    EMA), the base is frozen (no gradients, no optimizer state). None: every weight trains."""
-    frozen_dtype: Literal["float32", "bfloat16"] = "float32"
-    """With lora: the dtype the frozen base weights are stored in (bfloat16 halves them; the adapters stay float32)."""
+    EMA), the base is frozen (no gradients, no optimizer state), its matrices in lora.base_dtype (the setting a
+    finetune.lora run reads, so the plan describes that run). None: every weight trains."""
 
     def __post_init__(self) -> None:
         if self.strategy == "none" and self.world_size != 1:
@@ -108,8 +108,16 @@ class StepSpec:
             raise ValueError("world_size, micro_batch and micro_batches must be positive")
         if self.answer_tokens is not None and not 0 <= self.answer_tokens <= self.num_text_tokens - 1:
             raise ValueError(f"answer_tokens {self.answer_tokens} must lie in [0, {self.num_text_tokens - 1}]")
-        if self.frozen_dtype != "float32" and (self.lora is None or self.strategy == "fsdp2"):
-            raise ValueError(f"frozen_dtype {self.frozen_dtype}: only with lora, and strategy none or ddp")
+        if self.frozen_dtype != "float32" and (self.strategy == "fsdp2" or self.dtype != "bfloat16"):
+            raise ValueError(
+                f"lora.base_dtype {self.frozen_dtype}: only with strategy none or ddp, and dtype bfloat16 (the matmuls "
+                "of a bfloat16 base run in bfloat16, as in training)"
+            )
+
+    @property
+    def frozen_dtype(self) -> str:
+        """The frozen base matrices' dtype: lora.base_dtype (float32 without lora)."""
+        return "float32" if self.lora is None else self.lora.base_dtype
 
     @property
     def model(self) -> ModelConfig:
@@ -169,6 +177,7 @@ class StepMemory:
         out = dataclasses.asdict(self) | {"flops_per_step": self.flops_per_step}
         lora = self.spec.lora
         out["spec"]["lora"] = None if lora is None else lora.model_dump(mode="json")
+        out["spec"]["frozen_dtype"] = self.spec.frozen_dtype
         return out
 
 
@@ -248,7 +257,7 @@ def _build(spec: StepSpec, runtime: parallel.Runtime, mesh: Any) -> tuple[LapMod
 
 
 def _lora_model(spec: StepSpec) -> LapModel:
-    """The model with spec.lora's adapters (float32), its frozen base weights in spec.frozen_dtype.
+    """The model with spec.lora's adapters (float32), its frozen base matrices in spec.lora.base_dtype.
 
     peft moves each new adapter to its base layer's device (Module.to), which cannot swap fake tensors; so the
     adapters are put on a meta-device model outside fake mode, and the whole is then made on CPU (to_empty:
@@ -262,11 +271,7 @@ def _lora_model(spec: StepSpec) -> LapModel:
         model = lora.apply_lora(build_model(spec.model, device="meta"), spec.lora)
     model.to_empty(device="cpu")
     model.reset_parameters()
-    dtype = getattr(torch, spec.frozen_dtype)
-    with torch.no_grad():
-        for param in model.parameters():
-            if not param.requires_grad and param.dtype != dtype:
-                param.data = param.data.to(dtype)
+    lora.cast_frozen(model, getattr(torch, spec.lora.base_dtype))  # as apply_lora stored them (to_empty keeps it)
     return model
 
 

@@ -148,3 +148,77 @@ def test_the_finetune_stage_carries_lora_into_its_job_and_checks_the_targets(tmp
     bad = make_params(tmp_path, shards, finetune={"lora": {"rank": 4, "target_modules": ["qkv_proj"]}})
     with pytest.raises(ValueError, match=r"finetune\.lora\.target_modules: \['qkv_proj'\]"):
         finetune_job(bad, ckpt, "ur5e", 2, shards, tmp_path)
+
+
+BF16_BASE = LORA.model_copy(update={"base_dtype": "bfloat16"})
+
+
+def test_a_bfloat16_base_stores_its_matrices_in_bfloat16_and_only_the_adapters_train():
+    from lap.model.config import derive, get_preset
+
+    with pytest.raises(ValueError, match="base_dtype bfloat16 needs the model's compute_dtype bfloat16"):
+        lora.apply_lora(build_model("tiny", device="cpu"), BF16_BASE)
+    torch.manual_seed(0)
+    model = lora.apply_lora(build_model(derive(get_preset("tiny"), compute_dtype="bfloat16"), device="cpu"), BF16_BASE)
+    for name, param in model.named_parameters():
+        frozen_matrix = not lora.is_adapter(name) and param.ndim >= 2
+        assert param.dtype == (torch.bfloat16 if frozen_matrix else torch.float32), name  # 1-D: norms, biases
+        assert param.requires_grad == lora.is_adapter(name), name
+    module = parallel.PolicyModule(model)
+    optimizer = build_optimizer(module, Params().finetune.optim.model_copy(update={"lr": 1e-2, "warmup_steps": 0}))
+    assert {id(p) for g in optimizer.param_groups for p in g["params"]} == {
+        id(p) for n, p in model.named_parameters() if lora.is_adapter(n)
+    }
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    batch, losses = _batch(), []
+    for step in range(8):
+        torch.manual_seed(step % 2)
+        loss, _ = module(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        losses.append(loss.item())
+    for name, param in model.named_parameters():
+        assert torch.equal(param, before[name]) != lora.is_adapter(name), name
+        if lora.is_adapter(name):
+            assert optimizer.state[param]["exp_avg"].dtype == torch.float32  # AdamW's state stays float32
+    assert losses[-2] < losses[0] and losses[-1] < losses[1], losses
+
+
+def test_a_bfloat16_base_run_merges_to_a_float32_checkpoint_that_loads(tmp_path, shards):
+    from lap.model.config import derive
+
+    job = make_job(tmp_path, shards, num_steps=3, checkpoint_every=3, ema={"start_step": 1, "decay": 0.5})
+    job = job.model_copy(update={"lora": BF16_BASE, "run_key": job.run_key + "-bf16",
+                                 "model": derive(job.model, compute_dtype="bfloat16")})  # fmt: skip
+    launcher.fit(job)
+    ckpt = tmp_path / "runs" / job.run_key / checkpoint_name(3)
+    stored = checkpoint.read_weights(ckpt / checkpoint.RAW_WEIGHTS)
+    assert stored["embed.weight"].dtype == torch.bfloat16  # the base as it trained (a resume reads it back)
+    assert all(v.dtype == torch.float32 for k, v in stored.items() if lora.is_adapter(k))
+    out = lora.merge_checkpoint(ckpt, tmp_path / "merged")
+    for name in (checkpoint.WEIGHTS, checkpoint.RAW_WEIGHTS):
+        assert all(v.dtype == torch.float32 for v in load_file(str(out / name)).values()), name
+    policy = checkpoint.load_policy(out)
+    assert policy.config.lora is None and policy.config.model.compute_dtype == "bfloat16"  # as it trained
+    rows = pq.read_table(shards / load_manifest(shards)["splits"]["val"]["files"][0]["path"]).slice(0, 2)
+    batch = make_collator(policy.config, load_assets(job))(rows.to_pylist())
+    unmerged = lora.apply_lora(build_model(job.model, device="cpu"), BF16_BASE)
+    unmerged.load_state_dict(checkpoint.read_weights(ckpt / checkpoint.WEIGHTS))
+    unmerged.eval().attach_tokenizer(policy.tokenizer)
+    actions, unmerged_actions = _outputs(policy.model, batch)[0], _outputs(unmerged, batch)[0]
+    torch.testing.assert_close(actions.float(), unmerged_actions.float(), rtol=0, atol=0.05)  # bf16 matmuls both
+
+
+def test_the_finetune_stage_computes_a_bfloat16_base_in_bfloat16(tmp_path, shards):
+    from pipelines.finetune import finetune_job
+
+    job = make_job(tmp_path, shards, num_steps=1, checkpoint_every=1)
+    launcher.fit(job)
+    ckpt = tmp_path / "runs" / job.run_key / checkpoint_name(1)
+    params = make_params(tmp_path, shards, finetune={"lora": {"rank": 4, "alpha": 8.0, "base_dtype": "bfloat16"}})
+    adapted = finetune_job(params, ckpt, "ur5e", 2, shards, tmp_path)
+    assert adapted.lora == BF16_BASE and adapted.model.compute_dtype == "bfloat16"
+    assert finetune_job(make_params(tmp_path, shards), ckpt, "ur5e", 2, shards, tmp_path).model.compute_dtype == (
+        "float32"
+    )

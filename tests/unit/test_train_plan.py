@@ -5,6 +5,7 @@ two-rank, lap-3b and every-CPU-preset tests are slow (`make test-all`)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import socket
 
@@ -59,11 +60,13 @@ def test_lora_plan_matches_the_profiled_real_step(recompute):
 
 
 def test_lora_plan_keeps_the_frozen_base_in_bfloat16():
+    """The plan reads finetune.lora.base_dtype, the setting training reads (lap.train.lora.cast_frozen)."""
     spec = StepSpec(preset="tiny", lora=LoraConfig(rank=4), **(SMALL | {"dtype": "bfloat16"}))
-    half = plan_step(dataclasses.replace(spec, frozen_dtype="bfloat16"))
+    half = plan_step(dataclasses.replace(spec, lora=LoraConfig(rank=4, base_dtype="bfloat16")))
+    assert half.spec.frozen_dtype == "bfloat16" and half.to_dict()["spec"]["lora"]["base_dtype"] == "bfloat16"
     assert half.parts["parameters"] < 0.6 * plan_step(spec).parts["parameters"]
-    with pytest.raises(ValueError, match="frozen_dtype bfloat16: only with lora"):
-        dataclasses.replace(spec, lora=None, frozen_dtype="bfloat16")
+    with pytest.raises(ValueError, match="lora.base_dtype bfloat16: only with .* dtype bfloat16"):
+        dataclasses.replace(spec, lora=LoraConfig(rank=4, base_dtype="bfloat16"), dtype="float32")
 
 
 def _rank(rank: int, port: int, spec: StepSpec, out: str) -> None:
@@ -147,6 +150,13 @@ def test_plan_cli_plans_a_lora_fine_tune(tmp_path):
     assert "tiny+lora4" in result.output and "planned, not verified" in result.output
     result = CliRunner().invoke(main, args + ["--lora-targets", "q_proj,qkv"])
     assert result.exit_code == 2 and "target_modules: ['qkv'] name no nn.Linear" in result.output
+    result = CliRunner().invoke(main, args + ["--frozen-dtype", "bfloat16"])  # a bfloat16 base computes in bfloat16
+    assert result.exit_code == 2 and "lora.base_dtype bfloat16: only with" in result.output
+    out = tmp_path / "plan.json"
+    bf16 = [a if a != "float32" else "bfloat16" for a in args] + ["--frozen-dtype", "bfloat16", "--json", str(out)]
+    result = CliRunner().invoke(main, bf16)
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())[0]["spec"]["lora"]["base_dtype"] == "bfloat16"
 
 
 def test_bad_specs_are_refused():
