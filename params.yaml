@@ -237,6 +237,7 @@ sim:
     seed: 1000                  # trial i starts from seed + i, the same for every policy
     num_videos: 2               # mp4s per (embodiment, task) when a video directory is given
     render: true                # false: observations without images (scripted / random policies)
+    execution: osc              # osc: OSC_POSE on the end-effector targets; joint: JOINT_POSITION on IK joint targets (docs/sim.md)
 
 evaluate:
   shards_dir: outputs/shards    # val (seen embodiments) and eval/<embodiment> (held out) splits
@@ -276,6 +277,7 @@ evaluate:
                                 # against the demonstrations' seeds
       num_videos: 1             # mp4s per (embodiment, task) and method, logged to MLflow
       render: true
+      execution: osc            # osc | joint (joint-position control through lap.serve.ik: docs/sim.md)
     image_size: 64              # must equal sim.image_size (checked)
     fps: 10                     # must equal sim.fps (checked)
     flow_steps: 10

@@ -844,6 +844,13 @@ def sim_demo_cmd(embodiment: str, task: str, out: Path, seed: int, size: int, pa
 )
 @click.option("--render/--no-render", default=None, help="Render camera images (default: sim.closed_loop.render).")
 @click.option(
+    "--execution",
+    type=click.Choice(["osc", "joint"]),
+    default=None,
+    help="osc: OSC_POSE on end-effector targets; joint: joint-position control through IK (default: "
+    "sim.closed_loop.execution).",
+)
+@click.option(
     "--server",
     "server_url",
     default=None,
@@ -866,6 +873,7 @@ def sim_eval_cmd(
     seed: int | None,
     video_dir: Path | None,
     render: bool | None,
+    execution: str | None,
     server_url: str | None,
     json_out: Path | None,
     params_file: Path,
@@ -875,15 +883,18 @@ def sim_eval_cmd(
 
     _headless()
     from lap.serve.protocol import ServeError
-    from lap.sim.closed_loop import evaluate, format_results
+    from lap.sim.closed_loop import evaluate, format_results, format_tracking
     from lap.sim.embodiments import get_embodiment
     from lap.sim.policies import make_policy
     from lap.sim.tasks import get_task
 
     cfg = _sim_section(params_file)
-    changes = {"num_trials": trials, "seed": seed, "render": render}
+    changes = {"num_trials": trials, "seed": seed, "render": render, "execution": execution}
     loop = cfg.closed_loop.model_copy(update={k: v for k, v in changes.items() if v is not None})
     results = []
+    ik = None
+    if loop.execution == "joint":
+        from lap.serve.ik import sim_arm as ik
     served = _served_policy(server_url, params_file) if server_url else None
     try:
         for name in embodiments or (*cfg.training_embodiments, *cfg.held_out_embodiments):
@@ -891,7 +902,7 @@ def sim_eval_cmd(
                 emb, task = get_embodiment(name), get_task(task_name)
                 policy = served or make_policy(policy_name)
                 label = "server" if served else policy_name
-                kwargs = {"image_size": cfg.image_size, "fps": cfg.fps, "video_dir": video_dir}
+                kwargs = {"image_size": cfg.image_size, "fps": cfg.fps, "video_dir": video_dir, "ik": ik}
                 results.append(evaluate(policy, emb, task, loop, policy_name=label, **kwargs))
     except (ValueError, ConnectionError, ServeError) as exc:  # ServeError: a request to --server failed
         click.echo(str(exc), err=True)
@@ -900,6 +911,8 @@ def sim_eval_cmd(
         if served is not None:
             served.close()
     click.echo(format_results(results))
+    if loop.execution == "joint":
+        click.echo(format_tracking(results))
     if json_out is not None:
         json_out.write_text(json.dumps([r.to_dict() for r in results], indent=1) + "\n")
 

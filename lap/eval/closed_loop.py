@@ -163,13 +163,20 @@ class _EnvCache:
         self.key: tuple | None = None
         self.env: Any = None
 
-    def get(self, embodiment: Any, task: Any, *, image_size: int, fps: int, render: bool) -> Any:
+    def get(
+        self, embodiment: Any, task: Any, *, image_size: int, fps: int, render: bool, execution: str = "osc"
+    ) -> Any:
         from lap.sim.env import SimEnv
 
-        key = (embodiment.name, task.name, image_size, fps, render)
+        key = (embodiment.name, task.name, image_size, fps, render, execution)
         if key != self.key:
             self.close()
-            self.env = SimEnv(embodiment, task, image_size=image_size, fps=fps, render=render)
+            ik = None
+            if execution == "joint":
+                from lap.serve.ik import sim_arm as ik
+            self.env = SimEnv(
+                embodiment, task, image_size=image_size, fps=fps, render=render, execution=execution, ik=ik
+            )
             self.key = key
         return self.env
 
@@ -202,7 +209,7 @@ def run_block(block: TrialBlock, policy: EvalPolicy | None = None, lang: Languag
     size, fps = block.cfg.image_size, block.cfg.fps
     env = None
     if block.source is not None:
-        env = _ENVS.get(embodiment, task, image_size=size, fps=fps, render=trials.render)
+        env = _ENVS.get(embodiment, task, image_size=size, fps=fps, render=trials.render, execution=trials.execution)
     out = evaluate(
         _sim_policy(block, policy, lang), embodiment, task, trials, image_size=size, fps=fps,
         policy_name=block.method, video_dir=block.video_dir if block.num_videos else None, env=env,

@@ -5,6 +5,12 @@ policy, so two policies' trials pair up; only the discordant pairs carry informa
 the first policy ("challenger") solved and c only the second ("champion"), H0 "no difference" gives
 b ~ Bin(b + c, 1/2): McNemar's exact test, one-sided (the retraining gate) or two-sided (the report).
 
+Non-inferiority (`PairedTrials.noninferiority`): H0 "the challenger's success rate is lower by the margin or
+more", Delta = p_challenger - p_champion <= -margin, against Delta > -margin, by Tango's score test for paired
+proportions (Tango 1998, Stat Med 17:891; the score statistic with the restricted maximum-likelihood estimate
+of the discordant cell under H0), and its one-sided score confidence bound on Delta (the test rejects exactly
+when the bound lies above -margin).
+
 The report tests a family of such pairs at once and corrects it with Holm's step-down method (`holm`), which
 controls the family-wise error rate at alpha under any dependence between the tests (Holm 1979).
 """
@@ -61,6 +67,61 @@ class PairedTrials:
         if n == 0:
             return 1.0
         return float(min(1.0, 2 * min(stats.binom.cdf(b, n, 0.5), stats.binom.sf(b - 1, n, 0.5))))
+
+    def tango_z(self, delta0: float) -> float:
+        """Tango's score statistic for H0: Delta = delta0 (-1 < delta0 < 1), with b = challenger_only,
+        c = champion_only, n = trials:
+
+            Z = (b - c - n delta0) / sqrt(n (2 q + delta0 (1 - delta0)))
+            q = (-B + sqrt(B^2 + 8 n c delta0 (1 - delta0))) / (4 n),  B = -(b + c) + (2n - b + c) delta0
+
+        q: the restricted MLE of P(champion only) under H0. At delta0 = 0 it is McNemar's (b - c) / sqrt(b + c)."""
+        if not -1.0 < delta0 < 1.0:
+            raise ValueError(f"tango_z: delta0 must lie in (-1, 1), got {delta0}")
+        n, b, c = self.trials, self.challenger_only, self.champion_only
+        big_b = -(b + c) + (2 * n - b + c) * delta0
+        q = (-big_b + np.sqrt(big_b**2 + 8 * n * c * delta0 * (1 - delta0))) / (4 * n)
+        var = n * (2 * q + delta0 * (1 - delta0))
+        diff = b - c - n * delta0
+        if var <= 0:
+            return float(np.copysign(np.inf, diff)) if diff else 0.0
+        return float(diff / np.sqrt(var))
+
+    def tango_lower_bound(self, confidence: float) -> float:
+        """One-sided Tango score lower confidence bound on Delta: the smallest delta0 with Z(delta0) <= z_conf
+        (Z decreases in delta0; bisection to 1e-9)."""
+        from scipy import stats
+
+        z = float(stats.norm.ppf(confidence))
+        lo, hi = -1.0 + 1e-12, self.improvement
+        if self.tango_z(lo) <= z:
+            return -1.0
+        for _ in range(100):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if self.tango_z(mid) > z else (lo, mid)
+            if hi - lo < 1e-9:
+                break
+        return float(hi)
+
+    def noninferiority(self, margin: float, alpha: float = 0.05) -> dict[str, Any]:
+        """Tango's one-sided score test of H0: Delta <= -margin at level alpha: z, p = 1 - Phi(z), the
+        (1 - alpha) lower bound on Delta, and whether non-inferiority is shown (p < alpha)."""
+        from scipy import stats
+
+        if not 0 < margin < 1 or not 0 < alpha < 0.5:
+            raise ValueError(f"noninferiority: margin in (0, 1) and alpha in (0, 0.5), got {margin}, {alpha}")
+        z = self.tango_z(-margin)
+        p = float(stats.norm.sf(z))
+        return {
+            "test": "Tango score test, paired proportions, one-sided",
+            "margin": margin,
+            "alpha": alpha,
+            "difference": self.improvement,
+            "z": z,
+            "p_value": p,
+            "lower_bound": self.tango_lower_bound(1 - alpha),
+            "noninferior": p < alpha,
+        }
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self) | {"improvement": self.improvement, "p_value": self.p_value()}

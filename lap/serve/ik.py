@@ -35,8 +35,10 @@ log = logging.getLogger(__name__)
 
 QP_SOLVER = "quadprog"
 """qpsolvers backend of mink.solve_ik (the one the environment installs with mink 0.0.5)."""
-_DROPPED = ("sensors", "pairs", "excludes", "skins", "geoms", "meshes", "hfields", "materials", "textures")
-"""Model elements IK does not need; dropping them lets a URDF whose meshes are not on disk load."""
+_DROPPED = ("sensors", "pairs", "excludes", "skins", "geoms", "meshes", "hfields", "materials", "textures",
+            "actuators", "tendons", "equalities", "keys")  # fmt: skip
+"""Model elements IK does not need; dropping them lets a URDF whose meshes are not on disk load, and a scene's
+MJCF (a simulator's: grippers' actuators, tendons and keyframes on joints removed below) compile."""
 
 
 def _imports() -> tuple[Any, Any]:
@@ -284,3 +286,17 @@ def chunk_targets(chunk_H7: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, 
     """Absolute base-frame targets of a cumulative chunk a_k = [p_k - p_t, euler_xyz(R_t^T R_k), gripper] from the
     10-D state (p_t, R_t): positions [H, 3], rotations [H, 3, 3] (as lap.sim.env.chunk_targets)."""
     return state[:3] + chunk_H7[:, :3], rot6d_to_matrix(state[3:9]) @ euler_to_matrix(chunk_H7[:, 3:6], "xyz")
+
+
+def sim_arm(env: Any) -> Arm:
+    """The Arm of a simulated arm (lap.sim.env.SimEnv with execution "joint"): env.kinematics()'s compiled scene
+    MJCF, only the arm's joints movable, its grip site as end effector and its base body as base."""
+    import tempfile
+
+    kin = env.kinematics()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scene.xml"
+        path.write_text(kin["xml"])
+        cfg = RobotConfig(model=str(path), end_effector=kin["end_effector"], joints=kin["joints"], base=kin["base"],
+                          fps=kin["fps"], max_joint_velocity=kin["max_joint_velocity"])  # fmt: skip
+        return Arm(cfg)

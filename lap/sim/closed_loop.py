@@ -13,13 +13,14 @@ import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from lap.data.video import VideoEncoder
+from lap.language_action.geometry import matrix_to_axis_angle
 from lap.sim.config import ClosedLoopConfig
 from lap.sim.embodiments import Embodiment
 from lap.sim.env import Observation, SimEnv, chunk_targets, command_vector
@@ -40,6 +41,89 @@ class TrialOutcome:
     seconds: float  # simulated seconds, steps / fps
     wall_seconds: float
     video: str | None = None  # mp4 of the rollout, if saved
+    tracking: Tracking | None = None  # commanded vs achieved end-effector path, when recorded
+
+
+REACHED_MM = 1.0
+"""A step's target counts as reached by the IK when its joint target's forward kinematics lie within this (mm; the
+IK stops at 0.5 mm): what is left of the tracking error there is the controller's, not the target's feasibility
+(a target past a joint limit, below the table, or more than a step's joint speed away is not reached)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Tracking:
+    """How closely the achieved end-effector path followed the commanded targets, over the executed steps: after
+    step k the grip site's pose against target k (base frame). reached_*: the steps whose target the IK reached
+    (execution "joint"; REACHED_MM)."""
+
+    steps: int
+    position_rms_mm: float
+    position_max_mm: float
+    rotation_rms_deg: float
+    rotation_max_deg: float
+    ik_position_max_mm: float | None = None  # largest IK residual of the joint targets (execution "joint")
+    reached_steps: int | None = None
+    reached_position_rms_mm: float | None = None
+    reached_position_max_mm: float | None = None
+    free_steps: int | None = None  # reached, and the robot touched nothing outside itself before or after the step
+    free_position_rms_mm: float | None = None
+    free_position_max_mm: float | None = None
+
+    @classmethod
+    def from_errors(
+        cls, pos_err_m: list[float], rot_err_rad: list[float], ik_err_m: list[float], contact: list[bool] | None = None
+    ) -> Tracking:
+        pos, rot = np.asarray(pos_err_m) * 1000.0, np.degrees(np.asarray(rot_err_rad))
+        out = {}
+        if ik_err_m:
+            ik = np.asarray(ik_err_m) * 1000.0
+            reached = pos[ik <= REACHED_MM]
+            touched = np.asarray(contact if contact else [False] * len(pos), dtype=bool)
+            touched[1:] |= touched[:-1]  # in contact at the step's start (the end of the one before) or its end
+            free = pos[(ik <= REACHED_MM) & ~touched]
+            out = {
+                "ik_position_max_mm": float(ik.max()),
+                "reached_steps": len(reached),
+                "reached_position_rms_mm": _rms(reached),
+                "reached_position_max_mm": float(reached.max()) if len(reached) else 0.0,
+                "free_steps": len(free),
+                "free_position_rms_mm": _rms(free),
+                "free_position_max_mm": float(free.max()) if len(free) else 0.0,
+            }
+        return cls(
+            steps=len(pos),
+            position_rms_mm=_rms(pos),
+            position_max_mm=float(pos.max()) if len(pos) else 0.0,
+            rotation_rms_deg=_rms(rot),
+            rotation_max_deg=float(rot.max()) if len(rot) else 0.0,
+            **out,
+        )
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2))) if len(x) else 0.0
+
+
+@dataclasses.dataclass
+class TrackingLog:
+    """Per executed step: position (m) and rotation (rad) error of the achieved pose against its target, and the
+    IK residual of the step's joint target (execution "joint")."""
+
+    position_m: list[float] = dataclasses.field(default_factory=list)
+    rotation_rad: list[float] = dataclasses.field(default_factory=list)
+    ik_position_m: list[float] = dataclasses.field(default_factory=list)
+    contact: list[bool] = dataclasses.field(default_factory=list)
+
+    def record(self, env: SimEnv, pos: np.ndarray, rot: np.ndarray, ik_error_m: float | None = None) -> None:
+        ee_pos, ee_rot = env.ee_pose()  # reads the simulator state only
+        self.position_m.append(float(np.linalg.norm(ee_pos - pos)))
+        self.rotation_rad.append(float(np.linalg.norm(matrix_to_axis_angle(rot.T @ ee_rot))))
+        self.contact.append(env.robot_in_contact())
+        if ik_error_m is not None:
+            self.ik_position_m.append(float(ik_error_m))
+
+    def summary(self) -> Tracking:
+        return Tracking.from_errors(self.position_m, self.rotation_rad, self.ik_position_m, self.contact)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -63,8 +147,15 @@ class EvalResult:
             "task": self.task,
             "policy": self.policy,
             "success_rate": self.success_rate,
-            "trials": [dataclasses.asdict(o) for o in self.outcomes],
+            "trials": [_trial_dict(o) for o in self.outcomes],
         }
+
+
+def _trial_dict(outcome: TrialOutcome) -> dict[str, Any]:
+    d = dataclasses.asdict(outcome)
+    if d["tracking"] is None:  # the osc default's records as before
+        del d["tracking"]
+    return d
 
 
 def _check_chunk(chunk: Any, seed: int, step: int) -> np.ndarray:
@@ -105,6 +196,7 @@ def rollout(
     on_step: Callable[[Observation, np.ndarray], None] | None = None,
     done: Callable[[Observation], bool] | None = None,
     perturb: Callable[[int, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+    tracking: TrackingLog | None = None,
 ) -> tuple[bool, int]:
     """Run `policy` from `env.reset(seed)`; returns (success at the end, steps executed).
 
@@ -112,7 +204,9 @@ def rollout(
     Observations are made at queries only, unless `on_step` is given: then at every step, and
     on_step(observation before the step, the policy's command) is called for each step. With `perturb`,
     perturb(step, position, rotation) is the target actually sent (the demonstrator noise of
-    lap.sim.recorder), while on_step still gets the policy's own command.
+    lap.sim.recorder), while on_step still gets the policy's own command. With `tracking`, the achieved
+    end-effector pose after each step is compared with the policy's target of that step (a read of the state: the
+    physics and the random draws are those of a run without it).
     """
     reset = getattr(policy, "reset", None)
     if reset is not None:
@@ -123,12 +217,27 @@ def rollout(
         chunk = _check_chunk(policy(obs), seed, obs.step)[:actions_per_query]
         pos_H3, rot_H33, open_H = chunk_targets(obs, chunk)
         current = obs
-        for k in range(min(len(chunk), max_steps - obs.step)):
-            if perturb is None:
+        steps = min(len(chunk), max_steps - obs.step)
+        joint_H = None
+        if env.execution == "joint":
+            sent = [perturb(obs.step + k, pos_H3[k], rot_H33[k]) for k in range(steps)] if perturb else None
+            solution = env.solve_joints(
+                np.stack([p for p, _ in sent]) if sent else pos_H3[:steps],
+                np.stack([r for _, r in sent]) if sent else rot_H33[:steps],
+            )
+            joint_H = solution.joints_HJ
+        for k in range(steps):
+            if joint_H is not None:
+                command = command_vector(pos_H3[k], rot_H33[k], bool(open_H[k]))
+                env.step_joints(joint_H[k], bool(open_H[k]))
+            elif perturb is None:
                 command = env.step(pos_H3[k], rot_H33[k], bool(open_H[k]))
             else:
                 command = command_vector(pos_H3[k], rot_H33[k], bool(open_H[k]))
                 env.step(*perturb(obs.step + k, pos_H3[k], rot_H33[k]), bool(open_H[k]))
+            if tracking is not None:
+                ik_error = solution.position_error_m_H[k] if joint_H is not None else None
+                tracking.record(env, pos_H3[k], rot_H33[k], ik_error)
             success = env.success()
             if on_step is not None:
                 on_step(current, command)
@@ -148,16 +257,19 @@ def run_trial(
     time_limit_s: float,
     video_path: Path | None = None,
     perturb: Callable[[int, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+    track: bool = False,
 ) -> TrialOutcome:
     """One evaluation trial: until the task's success check or the time limit; optionally an mp4 of it.
-    `perturb` as in rollout (the oracle replays a noisy demonstration under its own noise)."""
+    `perturb` as in rollout (the oracle replays a noisy demonstration under its own noise). `track`: record the
+    end-effector tracking (TrialOutcome.tracking; always with execution "joint")."""
     start = time.perf_counter()
     frames: list[np.ndarray] = []
     on_step = (lambda obs, _command: frames.append(_frame(obs))) if video_path is not None else None
     max_steps = max(1, round(time_limit_s * env.fps))
+    tracking = TrackingLog() if track or env.execution == "joint" else None
     success, steps = rollout(
         env, policy, seed=seed, actions_per_query=actions_per_query, max_steps=max_steps, on_step=on_step,
-        perturb=perturb,
+        perturb=perturb, tracking=tracking,
     )  # fmt: skip
     if video_path is not None:
         frames.append(_frame(env.observe()))
@@ -169,6 +281,7 @@ def run_trial(
         seconds=steps / env.fps,
         wall_seconds=time.perf_counter() - start,
         video=str(video_path) if video_path is not None else None,
+        tracking=tracking.summary() if tracking is not None else None,
     )
 
 
@@ -183,22 +296,27 @@ def evaluate(
     policy_name: str = "policy",
     video_dir: str | Path | None = None,
     env: SimEnv | None = None,
+    ik: Callable[[SimEnv], Any] | None = None,
 ) -> EvalResult:
     """`cfg.num_trials` seeded trials of `policy`; the first `cfg.num_videos` are saved as mp4 under video_dir.
 
     `env`: an open SimEnv of this (embodiment, task, image size, fps, rendering) to run them in, left open (a
-    trial depends on its seed only: env.reset draws everything from it); None: one made and closed here."""
+    trial depends on its seed only: env.reset draws everything from it); None: one made and closed here, with `ik`
+    the IK solver of cfg.execution "joint" (lap.serve.ik.sim_arm)."""
     if video_dir is not None and cfg.num_videos and not cfg.render:
         raise ValueError("closed_loop.num_videos > 0 needs closed_loop.render: true (videos show the camera images)")
     time_limit = cfg.time_limit_s if cfg.time_limit_s is not None else task.time_limit_s
     outcomes = []
     owned = env is None
     if env is None:
-        env = SimEnv(embodiment, task, image_size=image_size, fps=fps, render=cfg.render)
-    elif (env.embodiment.name, env.task.name, env.image_size, env.fps, env.render) != (
-        embodiment.name, task.name, image_size, fps, cfg.render
+        env = SimEnv(
+            embodiment, task, image_size=image_size, fps=fps, render=cfg.render, execution=cfg.execution, ik=ik
+        )
+    elif (env.embodiment.name, env.task.name, env.image_size, env.fps, env.render, env.execution) != (
+        embodiment.name, task.name, image_size, fps, cfg.render, cfg.execution
     ):  # fmt: skip
-        given = f"{env.embodiment.name}/{env.task.name} at {env.image_size} px, {env.fps} fps, render={env.render}"
+        given = (f"{env.embodiment.name}/{env.task.name} at {env.image_size} px, {env.fps} fps, render={env.render}, "
+                 f"execution={env.execution}")  # fmt: skip
         raise ValueError(f"evaluate: the env given is {given}, not the trials' {embodiment.name}/{task.name}")
     with env if owned else contextlib.nullcontext(env):
         for i in range(cfg.num_trials):
@@ -275,4 +393,54 @@ def format_results(results: list[EvalResult]) -> str:
             f"{r.policy:<10} {r.embodiment:<13} {r.task:<11} {r.num_successes:>4}/{len(r.outcomes):<4} "
             f"{r.success_rate:>6.0%} {f'[{lo:.0%}, {hi:.0%}]':>13} {steps:>6.0f}"
         )
+    return "\n".join(lines)
+
+
+def tracking_summary(outcomes: Sequence[TrialOutcome]) -> dict[str, Any] | None:
+    """Tracking over every executed step of the outcomes that recorded it: position RMS and max (mm), rotation
+    RMS and max (deg), the largest IK residual (mm), and the position RMS and max over the steps whose target the
+    IK reached (REACHED_MM) and over those of them without contact (free); None when none recorded it."""
+    tracked = [o.tracking for o in outcomes if o.tracking is not None and o.tracking.steps]
+    if not tracked:
+        return None
+    out = {
+        "trials": len(tracked),
+        "steps": sum(t.steps for t in tracked),
+        "position_rms_mm": _pooled_rms([(t.position_rms_mm, t.steps) for t in tracked]),
+        "position_max_mm": max(t.position_max_mm for t in tracked),
+        "rotation_rms_deg": _pooled_rms([(t.rotation_rms_deg, t.steps) for t in tracked]),
+        "rotation_max_deg": max(t.rotation_max_deg for t in tracked),
+    }
+    reached = [t for t in tracked if t.reached_steps is not None]
+    if reached:
+        out |= {
+            "ik_position_max_mm": max(t.ik_position_max_mm for t in reached),
+            "reached_steps": sum(t.reached_steps for t in reached),
+            "reached_position_rms_mm": _pooled_rms([(t.reached_position_rms_mm, t.reached_steps) for t in reached]),
+            "reached_position_max_mm": max(t.reached_position_max_mm for t in reached),
+            "free_steps": sum(t.free_steps for t in reached),
+            "free_position_rms_mm": _pooled_rms([(t.free_position_rms_mm, t.free_steps) for t in reached]),
+            "free_position_max_mm": max(t.free_position_max_mm for t in reached),
+        }
+    return out
+
+
+def _pooled_rms(rms_and_counts: list[tuple[float, int]]) -> float:
+    total = sum(n for _, n in rms_and_counts)
+    return float(np.sqrt(sum(r * r * n for r, n in rms_and_counts) / total)) if total else 0.0
+
+
+def format_tracking(results: list[EvalResult]) -> str:
+    """One row per (embodiment, task): the end-effector tracking over all executed steps (base frame), and over the
+    steps whose target the IK reached."""
+    lines = [f"{'embodiment':<13} {'task':<11} {'steps':>6} {'rms mm':>7} {'max mm':>7} {'max deg':>8} "
+             f"{'reached':>8} {'rms mm':>7} {'max mm':>7}"]  # fmt: skip
+    for r in results:
+        t = tracking_summary(r.outcomes)
+        if t is not None:
+            lines.append(
+                f"{r.embodiment:<13} {r.task:<11} {t['steps']:>6} {t['position_rms_mm']:>7.2f} "
+                f"{t['position_max_mm']:>7.2f} {t['rotation_max_deg']:>8.3f} {t.get('reached_steps', 0):>8} "
+                f"{t.get('reached_position_rms_mm', 0.0):>7.2f} {t.get('reached_position_max_mm', 0.0):>7.2f}"
+            )
     return "\n".join(lines)

@@ -41,6 +41,9 @@ class ClosedLoopConfig(Section):
     """Trials per (embodiment, task) saved as mp4 when a video directory is given."""
     render: bool = True
     """Render the cameras; false gives observations without images (for policies that do not look)."""
+    execution: Literal["osc", "joint"] = "osc"
+    """How the arm executes the targets: osc, robosuite's OSC_POSE controller on the end-effector targets; joint, its
+    JOINT_POSITION controller on joint targets solved by inverse kinematics (lap.serve.ik, docs/sim.md)."""
 
 
 class DemoNoiseConfig(Section):

@@ -4,6 +4,11 @@
 `observe()` renders both cameras and reads the robot state, `step(pos, rot, open)` sends one OSC target
 and advances one control period (1 / fps). Frames are defined in lap/sim/embodiments.py.
 
+Execution (`execution`): "osc" drives the arm with robosuite's OSC_POSE controller on the end-effector targets;
+"joint" with its JOINT_POSITION controller on absolute joint targets, which `solve_joints` computes from the
+end-effector targets by inverse kinematics (the `ik` given, lap.serve.ik.sim_arm: lap.serve.ik.Arm on the arm's
+own compiled model, as a joint-commanded robot is served); `step_joints` sends one.
+
 Seeds: the arm's joint noise and the object placement come from separate streams of the trial seed,
 so a seed places the objects identically on every embodiment.
 """
@@ -12,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import mujoco
@@ -40,6 +45,18 @@ ROBOT_STREAM, PLACEMENT_STREAM = 0, 1
 """Streams of a trial seed: np.random.default_rng((seed, stream))."""
 IK_ITERATIONS, IK_DAMPING = 200, 0.05
 """The start pose's inverse kinematics: damped least squares steps and damping."""
+EXECUTIONS = ("osc", "joint")
+"""How the arm is driven: robosuite's OSC_POSE on end-effector targets, or JOINT_POSITION on IK joint targets."""
+JOINT_KP = 2500.0
+"""Stiffness of the joint position controller, 1/s^2: robosuite multiplies kp * error - kd * velocity by the arm's
+mass matrix (computed torque), so one value gives every arm the same closed-loop dynamics, natural frequency
+sqrt(kp) = 50 rad/s (critically damped: after one 0.1 s control period at 10 fps a joint is ~4% short of its
+target). OSC's kp 150 lags a moving target by centimetres; the joint loop has to track within millimetres."""
+JOINT_DAMPING_RATIO = 1.0
+"""Critical damping of the joint position controller (kd = 2 sqrt(kp) damping_ratio)."""
+JOINT_MAX_VELOCITY = 2.0
+"""rad/s per joint the IK's targets may use (lap.serve.ik max_step = 2.0 / fps): below every catalogue arm's
+rating (Panda 2.175-2.61, UR5e 3.14), far above what the policies command."""
 _START_JOINTS: dict[tuple[str, tuple[float, ...]], np.ndarray] = {}
 """Solved start joints per (embodiment, start position): one solve per process."""
 
@@ -87,10 +104,26 @@ def command_vector(pos: np.ndarray, rot: np.ndarray, gripper_open: bool) -> np.n
     return np.concatenate([pos, matrix_to_axis_angle(rot), [-1.0 if gripper_open else 1.0]]).astype(np.float32)
 
 
-def controller_config(embodiment: Embodiment) -> dict:
-    """robosuite's BASIC composite config with the arm on absolute OSC_POSE targets in the world frame."""
+def controller_config(embodiment: Embodiment, execution: str = "osc") -> dict:
+    """robosuite's BASIC composite config with the arm on absolute OSC_POSE targets in the world frame ("osc") or
+    on absolute JOINT_POSITION targets ("joint", JOINT_KP, JOINT_DAMPING_RATIO); the gripper as robosuite's."""
+    if execution not in EXECUTIONS:
+        raise ValueError(f"execution must be one of {', '.join(EXECUTIONS)}, got {execution!r}")
     cfg = load_composite_controller_config(controller="BASIC", robot=embodiment.arm)
     arm = dict(cfg["body_parts"]["right"])
+    if execution == "joint":
+        arm = {
+            "type": "JOINT_POSITION",
+            "input_type": "absolute",
+            "impedance_mode": "fixed",
+            "kp": JOINT_KP,
+            "damping_ratio": JOINT_DAMPING_RATIO,
+            "qpos_limits": None,
+            "interpolation": None,
+            "ramp_ratio": 0.2,
+            "gripper": arm["gripper"],
+        }
+        return {**cfg, "body_parts": {"right": arm}}
     arm.update(
         input_type="absolute",
         input_ref_frame="world",
@@ -104,18 +137,28 @@ def controller_config(embodiment: Embodiment) -> dict:
 class SimEnv:
     """A robosuite scene for (embodiment, task) with the catalog's cameras, frames and gripper reading."""
 
-    def __init__(self, embodiment: Embodiment, task: Task, *, image_size: int = 64, fps: int = 10, render: bool = True):
+    def __init__(
+        self,
+        embodiment: Embodiment,
+        task: Task,
+        *,
+        image_size: int = 64,
+        fps: int = 10,
+        render: bool = True,
+        execution: str = "osc",
+        ik: Callable[[SimEnv], Any] | None = None,
+    ):
         if image_size < 8 or image_size % 2:
             raise ValueError(f"image_size must be an even number >= 8, got {image_size}")
         if not 1 <= fps <= 100 or 500 % fps:
             raise ValueError(f"fps must divide 500 (the physics runs at 500 Hz), got {fps}")
         self.embodiment, self.task = embodiment, task
-        self.image_size, self.fps, self.render = image_size, fps, render
+        self.image_size, self.fps, self.render, self.execution = image_size, fps, render, execution
         self.raw = scenes.SCENES[task.name](
             task,
             robots=embodiment.arm,
             gripper_types=embodiment.gripper.model,
-            controller_configs=controller_config(embodiment),
+            controller_configs=controller_config(embodiment, execution),
             initialization_noise={"type": "gaussian", "magnitude": JOINT_NOISE},
             has_renderer=False,
             has_offscreen_renderer=render,
@@ -146,6 +189,11 @@ class SimEnv:
         self._step = 0
         self._instruction = task.instruction
         self._nominal: dict[str, ObjectState] = {}
+        self.arm = None
+        if execution == "joint":
+            if ik is None:
+                raise ValueError("execution 'joint' needs an IK solver: SimEnv(..., ik=lap.serve.ik.sim_arm)")
+            self.arm = ik(self)
 
     # -- set-up -----------------------------------------------------------------------------------
 
@@ -223,6 +271,19 @@ class SimEnv:
             f"(residual {np.linalg.norm(err[:3]) * 1000:.1f} mm, {np.degrees(np.linalg.norm(err[3:])):.1f} deg)"
         )
 
+    def kinematics(self) -> dict[str, Any]:
+        """What an IK solver of this arm needs (lap.serve.ik.sim_arm): the scene's compiled MJCF, the arm's joints,
+        the grip site (end effector), the base body, the control rate and the joint speed cap."""
+        joints = tuple(self.raw.robots[0].robot_joints)
+        return {
+            "xml": self.raw.sim.model.get_xml(),
+            "joints": joints,
+            "end_effector": self._m.site(self._ee_site).name,
+            "base": self._m.body(self._base_body).name,
+            "fps": float(self.fps),
+            "max_joint_velocity": (JOINT_MAX_VELOCITY,) * len(joints),
+        }
+
     def _descends_from(self, body: int, ancestor: int) -> bool:
         while body > 0:
             if body == ancestor:
@@ -251,6 +312,21 @@ class SimEnv:
         self.raw.step(world)
         self._step += 1
         return command
+
+    def solve_joints(self, pos_H3: np.ndarray, rot_H33: np.ndarray) -> Any:
+        """Joint targets [H, J] reaching base-frame targets in turn from the current joints (execution "joint"):
+        lap.serve.ik.IKSolution."""
+        if self.arm is None:
+            raise ValueError("solve_joints needs execution 'joint'")
+        return self.arm.solve(self.arm.clip_start(self.joints()), pos_H3, rot_H33)
+
+    def step_joints(self, q_J: np.ndarray, gripper_open: bool) -> None:
+        """Send absolute arm joint targets [J] (rad) and the gripper for one control period (execution "joint")."""
+        if self.execution != "joint":
+            raise ValueError("step_joints needs execution 'joint'")
+        q_J = validate_finite(np.asarray(q_J, dtype=np.float64), name="joint targets")
+        self.raw.step(np.concatenate([q_J, [-1.0 if gripper_open else 1.0]]))
+        self._step += 1
 
     def step_command(self, command: np.ndarray) -> np.ndarray:
         """Replay a recorded command (the float32 [7] that `step` returned)."""
@@ -290,6 +366,21 @@ class SimEnv:
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self._to_base(self._d.site_xpos[self._ee_site], self._d.site_xmat[self._ee_site].reshape(3, 3))
+
+    def robot_in_contact(self) -> bool:
+        """Whether a geom of the arm, its mount or its gripper touches anything outside the robot (table, cube)."""
+        if not hasattr(self, "_robot_bodies"):
+            prefixes = ("robot0_", "gripper0_", "mount0_")
+            self._robot_bodies = {
+                b for b in range(self._m.nbody) if (mujoco.mj_id2name(self._m, mujoco.mjtObj.mjOBJ_BODY, b) or "")
+                .startswith(prefixes)
+            }  # fmt: skip
+        for i in range(self._d.ncon):
+            c = self._d.contact[i]
+            a, b = (int(self._m.geom_bodyid[g]) in self._robot_bodies for g in (c.geom1, c.geom2))
+            if a != b:
+                return True
+        return False
 
     def gripper_opening(self) -> float:
         return self.embodiment.gripper.opening(float(self._d.qpos[self._gripper_qpos]))

@@ -1,0 +1,113 @@
+"""Joint execution in the simulator (SimEnv execution "joint": robosuite's JOINT_POSITION controller on joint targets
+that lap.serve.ik solves from the end-effector targets), and the OSC default left as it was."""
+
+from __future__ import annotations
+
+import numpy as np
+import pydantic
+import pytest
+
+pytestmark = pytest.mark.sim
+
+OSC_MAIN = {  # the scripted expert on panda/lift, 4 actions per query, 10 s: main's a99a733 before joint execution
+    0: (True, 46, [0.6106208329289712, 0.009068767563090328, -0.06001783313787801]),
+    1: (True, 37, [0.5370254562260477, 0.018049917946222502, -0.05862974407352972]),
+}
+
+
+def _env(execution: str):
+    from lap.serve.ik import sim_arm
+    from lap.sim.embodiments import EMBODIMENTS
+    from lap.sim.env import SimEnv
+    from lap.sim.tasks import TASKS
+
+    ik = sim_arm if execution == "joint" else None
+    return SimEnv(EMBODIMENTS["panda"], TASKS["lift"], render=False, execution=execution, ik=ik)
+
+
+def _trial(env, seed: int, *, track: bool = False):
+    from lap.sim.closed_loop import run_trial
+    from lap.sim.policies import ScriptedPolicy
+
+    return run_trial(env, ScriptedPolicy(), seed=seed, actions_per_query=4, time_limit_s=10.0, track=track)
+
+
+def test_the_scripted_expert_lifts_the_cube_in_joint_execution_and_tracks_its_path():
+    with _env("joint") as env:
+        outcome = _trial(env, 0)
+        assert env.arm is not None and env.arm.num_joints == 7
+    assert outcome.success
+    t = outcome.tracking
+    assert t is not None and t.steps == outcome.steps
+    assert t.position_rms_mm <= 5.0 and t.position_max_mm <= 15.0, t
+    assert t.ik_position_max_mm is not None and t.ik_position_max_mm < 1.0  # the IK's tolerance is 0.5 mm
+    assert t.reached_steps == t.steps and t.reached_position_rms_mm == pytest.approx(t.position_rms_mm)
+
+
+def test_osc_execution_gives_mains_outcomes_with_and_without_tracking():
+    with _env("osc") as env:
+        for seed, (success, steps, ee_pos) in OSC_MAIN.items():
+            for track in (False, True):  # tracking only reads the state
+                outcome = _trial(env, seed, track=track)
+                assert (outcome.success, outcome.steps) == (success, steps)
+                np.testing.assert_allclose(env.ee_pose()[0], ee_pos, rtol=0, atol=1e-9)
+                assert (outcome.tracking is not None) == track
+
+
+def test_tracking_separates_the_steps_whose_target_the_ik_reached():
+    from lap.sim.closed_loop import Tracking, tracking_summary
+
+    t = Tracking.from_errors([0.001, 0.003, 0.05], [0.0, 0.0, 0.0], [0.0002, 0.0004, 0.04])
+    assert (t.steps, t.reached_steps) == (3, 2)
+    assert t.position_max_mm == pytest.approx(50.0) and t.reached_position_max_mm == pytest.approx(3.0)
+    assert t.reached_position_rms_mm == pytest.approx(np.sqrt((1 + 9) / 2))
+    assert t.ik_position_max_mm == pytest.approx(40.0)
+    assert Tracking.from_errors([0.002], [0.0], []).reached_steps is None  # osc: no IK
+    # free: no contact after the step nor after the one before
+    touch = Tracking.from_errors([0.001, 0.02, 0.03, 0.002], [0.0] * 4, [0.0] * 4, [False, True, False, False])
+    assert (touch.free_steps, touch.free_position_max_mm) == (2, pytest.approx(2.0))
+
+    class _Outcome:
+        tracking = t
+
+    pooled = tracking_summary([_Outcome(), _Outcome()])
+    assert (pooled["steps"], pooled["reached_steps"]) == (6, 4)
+    assert pooled["reached_position_rms_mm"] == pytest.approx(t.reached_position_rms_mm)
+
+
+def test_the_joint_controller_config_and_its_errors():
+    from lap.sim.embodiments import EMBODIMENTS
+    from lap.sim.env import JOINT_KP, controller_config
+
+    arm = controller_config(EMBODIMENTS["ur5e"], "joint")["body_parts"]["right"]
+    assert (arm["type"], arm["input_type"], arm["kp"]) == ("JOINT_POSITION", "absolute", JOINT_KP)
+    assert controller_config(EMBODIMENTS["ur5e"])["body_parts"]["right"]["type"] == "OSC_POSE"
+    with pytest.raises(ValueError, match="execution must be one of osc, joint"):
+        controller_config(EMBODIMENTS["panda"], "ik")
+
+
+def test_closed_loop_configs_take_osc_or_joint_only():
+    from lap.config import ClosedLoopEvalConfig
+    from lap.sim.config import ClosedLoopConfig
+
+    assert ClosedLoopConfig().execution == "osc"
+    assert ClosedLoopEvalConfig().trials.execution == "osc"
+    assert ClosedLoopConfig(execution="joint").execution == "joint"
+    with pytest.raises(pydantic.ValidationError, match="execution"):
+        ClosedLoopConfig(execution="ik")
+
+
+def test_joint_execution_needs_an_ik_solver():
+    from lap.sim.embodiments import EMBODIMENTS
+    from lap.sim.env import SimEnv
+    from lap.sim.tasks import TASKS
+
+    with pytest.raises(ValueError, match="execution 'joint' needs an IK solver"):
+        SimEnv(EMBODIMENTS["panda"], TASKS["lift"], render=False, execution="joint")
+
+
+def test_step_joints_needs_joint_execution():
+    with _env("osc") as env:
+        env.reset(0)
+        with pytest.raises(ValueError, match="step_joints needs execution 'joint'"):
+            env.step_joints(np.zeros(7), True)
