@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 
 import torch
@@ -30,6 +31,7 @@ from lap.model.attention import prepare_mask
 from lap.model.config import ModelConfig, derive, get_preset
 from lap.model.flow import ActionHead, interpolate, sample_time
 from lap.model.gemma import AdaRMSNorm, RMSNorm, rope_tables
+from lap.model.guidance import FlowGuide, guided_velocity
 from lap.model.losses import TokenClasses, answer_rows, ce_loss, flow_loss, token_metrics
 from lap.model.mot import EXPERT, VLM, JointLayer, PrefixCache, Stream
 from lap.model.vision import Projector, VisionTower
@@ -148,32 +150,51 @@ class LapModel(nn.Module):
 
     @torch.no_grad()
     def sample_actions(
-        self, batch: Batch, *, num_steps: int = 10, noise: Tensor | None = None, use_cache: bool = True
+        self,
+        batch: Batch,
+        *,
+        num_steps: int = 10,
+        noise: Tensor | None = None,
+        use_cache: bool = True,
+        guide: FlowGuide | None = None,
     ) -> Tensor:
         """Euler-integrate the flow from noise (t = 1) to actions (t = 0): [B, A, D] normalized actions.
 
         The prefix (images + prompt; any answer tokens are ignored) is encoded once into a read-only
         key/value cache; use_cache=False re-encodes it jointly with the actions at every step.
+        guide (real-time chunking, lap/model/guidance.py) pulls the chunk's first actions toward a
+        target with PiGDM guidance; it costs one backward pass through the expert per step.
         """
         cfg = self.config
         if not cfg.has_expert:
             raise ValueError("variant vla0 has no action expert; decode its digits from generate()")
         self._check_batch(batch, need_actions=False)
         shape = (batch.batch_size, cfg.action_horizon, cfg.action_dim)
+        if guide is not None and guide.target_BAD.shape != shape:
+            raise ValueError(f"guide target {tuple(guide.target_BAD.shape)} != chunk shape {shape}")
         x_BAD = torch.randn(shape, device=batch.tokens.device) if noise is None else noise.float()
         with self._autocast():
             x_pre, tok_pre = self._prefix(batch, keep_answer=False)
             cache = self._run([(x_pre, None, tok_pre), None], keep_kv=True)[1] if use_cache else None
             prefix = None if use_cache else (x_pre, None, tok_pre)
             streams = None  # masks and RoPE tables do not change between steps: built once
-            for step in range(num_steps):
-                t_B = torch.full((shape[0],), 1.0 - step / num_steps, device=x_BAD.device)
-                x_in, cond, tok_act = self._suffix(tok_pre, x_BAD, t_B)
+
+            def velocity(x: Tensor, t_B: Tensor) -> Tensor:
+                nonlocal streams
+                x_in, cond, tok_act = self._suffix(tok_pre, x, t_B)
                 if streams is None:
                     streams = self._streams([prefix, (x_in, cond, tok_act)], cache)
                 streams[EXPERT] = dataclasses.replace(streams[EXPERT], x=x_in, cond=cond)
                 (_, h_act), _ = self._layers(list(streams), cache)
-                x_BAD = x_BAD - self._velocity_out(h_act, cond) / num_steps
+                return self._velocity_out(h_act, cond)
+
+            for step in range(num_steps):
+                t_B = torch.full((shape[0],), 1.0 - step / num_steps, device=x_BAD.device)
+                if guide is None:
+                    v_BAD = velocity(x_BAD, t_B)
+                else:
+                    v_BAD = guided_velocity(functools.partial(velocity, t_B=t_B), x_BAD, 1.0 - step / num_steps, guide)
+                x_BAD = x_BAD - v_BAD / num_steps
         return x_BAD
 
     @torch.no_grad()
