@@ -42,9 +42,10 @@ from lap.language_action import (
 from lap.methods import registry as methods
 from lap.methods.lap import LapText
 from lap.methods.pi0 import NoTarget
+from lap.model.guidance import DEFAULT_BETA, FlowGuide, soft_mask
 from lap.serve.ik import Arm, chunk_targets
 from lap.serve.protocol import PROTOCOL_VERSION, RequestError, ServeError
-from lap.serve.request import Query, example_request, parse_request
+from lap.serve.request import Query, Rtc, example_request, parse_request
 from lap.serve.safety import apply_joint_safety, apply_safety, apply_safety_per_step
 from lap.types import ACTION_DIM, STATE_DIM, Batch, LASample, Tokenizer
 
@@ -341,6 +342,8 @@ class LapPolicy:
                         "decode_text: this server does not decode text on request (serve.decode_text and "
                         "serve.allow_request_decode_text are false)"
                     )
+                if q.rtc is not None:
+                    self._check_rtc(q.rtc)
                 batches.append(self.to_batch(q))
                 queries.append(q)
                 slots.append(i)
@@ -358,14 +361,43 @@ class LapPolicy:
                     out[i]["policy_timing"] = {**timing, "infer_ms": _ms(time.perf_counter() - start)}
         return out
 
-    @torch.inference_mode()
+    def _check_rtc(self, rtc: Rtc) -> None:
+        horizon = self.model.config.action_horizon
+        if self.answer_format is not None or self.action_chunk != "cumulative" or self.arm is not None:
+            raise RequestError("rtc: real-time chunking needs a flow policy answering cumulative end-effector chunks")
+        if len(rtc.prev_actions) > horizon:
+            raise RequestError(f"rtc/prev_actions: {len(rtc.prev_actions)} actions, more than the horizon {horizon}")
+
+    def _guide(self, queries: Sequence[Query]) -> FlowGuide | None:
+        """The requests' rtc fields as one FlowGuide (rows without rtc weigh 0: unguided), or None if none asks."""
+        if all(q.rtc is None for q in queries):
+            return None
+        horizon, dim = self.model.config.action_horizon, self.model.config.action_dim
+        target_BAD = np.zeros((len(queries), horizon, dim), np.float32)
+        weight_BA = torch.zeros(len(queries), horizon)
+        for b, q in enumerate(queries):
+            if q.rtc is not None:
+                prev_K7 = reexpress_chunk(q.rtc.prev_actions, q.rtc.prev_state, q.state)
+                target_BAD[b, : len(prev_K7)] = normalize(prev_K7, self.norm["actions"])
+                weight_BA[b] = soft_mask(horizon, q.rtc.delay_steps, len(prev_K7))
+        target = torch.from_numpy(target_BAD).to(self.device)
+        return FlowGuide(target, weight_BA.to(self.device), beta=DEFAULT_BETA)
+
     def _run(self, queries: Sequence[Query], batches: Sequence[Batch]) -> tuple[np.ndarray, dict[int, str]]:
+        guide = None if self.method.answer_chunks is not None else self._guide(queries)
+        # Guidance differentiates through the expert, which inference mode forbids; no_grad allows it.
+        with torch.inference_mode() if guide is None else torch.no_grad():
+            return self._sample(queries, batches, guide)
+
+    def _sample(
+        self, queries: Sequence[Query], batches: Sequence[Batch], guide: FlowGuide | None
+    ) -> tuple[np.ndarray, dict[int, str]]:
         batch = _cat(batches).to(self.device)
         if self.method.answer_chunks is not None:
             return self.method.answer_chunks(self.model, self.tokenizer, batch, self.answer_format)
         noise_BAD = torch.stack([self._noise(q) for q in queries]).to(self.device)
         actions_BAD = self.model.sample_actions(
-            batch, num_steps=self.cfg.num_steps, noise=noise_BAD, use_cache=self.cfg.use_cache
+            batch, num_steps=self.cfg.num_steps, noise=noise_BAD, use_cache=self.cfg.use_cache, guide=guide
         )
         texts = {}
         wants = [self.cfg.decode_text if q.decode_text is None else q.decode_text for q in queries]
@@ -418,6 +450,17 @@ class LapPolicy:
             for out in self.infer_batch([example_request(self.metadata, seed=i) for i in range(n)]):
                 if isinstance(out, ServeError):
                     raise out
+
+
+def reexpress_chunk(prev_K7: np.ndarray, prev_state: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """Cumulative actions [K, 7] answered for prev_state as the same absolute targets relative to `state`:
+    [p_k - p_t, euler_xyz(R_t^T R_k), gripper] (lap.sim.env.chunk_targets' action space)."""
+    pos_K3, rot_K33 = chunk_targets(prev_K7, prev_state)
+    out = np.empty_like(prev_K7)
+    out[:, :3] = pos_K3 - state[:3]
+    out[:, 3:6] = matrix_to_euler(rot6d_to_matrix(state[3:9]).T @ rot_K33, "xyz")
+    out[:, 6] = prev_K7[:, 6]
+    return out
 
 
 def reference_answer(response: dict[str, Any], state: np.ndarray) -> dict[str, Any]:

@@ -4,7 +4,8 @@ Accepted layouts (openpi / LAP names, and ours):
 
     {"observation": {"base_0_rgb": uint8 [H, W, 3], "left_wrist_0_rgb": uint8 [H, W, 3], "state": float [10]},
      "prompt": str, "frame_description": "end-effector frame" | "robot base frame" (optional),
-     "noise_seed": int (optional), "decode_text": bool (optional)}
+     "noise_seed": int (optional), "decode_text": bool (optional),
+     "rtc": {"prev_actions": float [K, 7], "prev_state": float [10], "delay_steps": int} (optional)}
 
 openpi's flat keys ("observation/base_0_rgb", ...) are accepted as well, and our own names
 (image_primary / primary / image, image_wrist / wrist / wrist_image; instruction for prompt;
@@ -48,6 +49,8 @@ FRAME_NAMES = {
     "end effector frame": "end_effector",
 }
 """frame_description values (case-insensitive) and the frame each names."""
+MAX_RTC_ACTIONS = 1024
+"""Longest rtc.prev_actions accepted by the parser (the policy then refuses more than its action horizon)."""
 MAX_IMAGE_SIDE = 4096
 MAX_PROMPT_CHARS = 2000
 MAX_STATE_POSITION_M = 10.0
@@ -73,6 +76,16 @@ class Query:
     noise_seed: int | None = None
     decode_text: bool | None = None  # None: the server's setting
     joint_position: np.ndarray | None = None  # float64 [J] inside the joint range; joint-space serving only
+    rtc: Rtc | None = None  # real-time chunking: inpaint the chunk's start (docs/serving.md)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Rtc:
+    """A request's real-time chunking field: the previous answer's unexecuted actions and their query's state."""
+
+    prev_actions: np.ndarray  # float64 [K, 7]: the rest of the previous "actions", as returned (relative to prev_state)
+    prev_state: np.ndarray  # float64 [10]: the state of the request that returned them
+    delay_steps: int  # actions of prev_actions the robot executes while this request is answered (0 <= d <= K)
 
 
 def _observation(request: Mapping[str, Any]) -> dict[str, Any]:
@@ -228,6 +241,45 @@ def _optional(request: Mapping[str, Any], name: str, kind: type) -> Any:
     return value
 
 
+def _rtc_floats(name: str, value: Any) -> np.ndarray:
+    """A finite float64 array of a numpy array or nested lists of numbers."""
+    try:
+        array = np.asarray(value)
+    except ValueError:
+        array = np.asarray(None)
+    if array.dtype.kind not in "fiu" or array.ndim > 2:
+        raise RequestError(f"rtc/{name}: expected a float array, got {brief(value)}")
+    if not np.isfinite(array).all():
+        raise RequestError(f"rtc/{name}: non-finite values")
+    return array.astype(np.float64)
+
+
+def _rtc(request: Mapping[str, Any]) -> Rtc | None:
+    value = request.get("rtc")
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise RequestError(f"rtc: expected a map with prev_actions, prev_state, delay_steps, got {brief(value)}")
+    for key in ("prev_actions", "prev_state", "delay_steps"):
+        if key not in value:
+            raise RequestError(f"rtc: missing key {key!r} (prev_actions [K, 7], prev_state [10], delay_steps)")
+    actions = _rtc_floats("prev_actions", value["prev_actions"])
+    if actions.ndim != 2 or actions.shape[1] != 7 or not 1 <= actions.shape[0] <= MAX_RTC_ACTIONS:
+        shape = list(actions.shape)
+        raise RequestError(f"rtc/prev_actions: expected shape [K, 7], 1 <= K <= {MAX_RTC_ACTIONS}, got {shape}")
+    prev_state = _rtc_floats("prev_state", value["prev_state"])
+    if prev_state.shape != (STATE_DIM,):
+        raise RequestError(f"rtc/prev_state: expected shape [{STATE_DIM}], got {list(prev_state.shape)}")
+    try:
+        _check_pose(prev_state)
+    except RequestError as exc:
+        raise RequestError(str(exc).replace("observation/state", "rtc/prev_state")) from None
+    delay = _optional(value, "delay_steps", int)
+    if delay is None or delay > actions.shape[0]:
+        raise RequestError(f"rtc/delay_steps: expected an integer in [0, K = {actions.shape[0]}], got {brief(delay)}")
+    return Rtc(prev_actions=actions, prev_state=prev_state, delay_steps=delay)
+
+
 def parse_request(request: Any, *, default_frame: str = "base", arm: Arm | None = None) -> Query:
     """The checked Query; RequestError names the key and what was expected. arm: joint-space serving (the state
     comes from the observation's joint_position and gripper)."""
@@ -253,6 +305,7 @@ def parse_request(request: Any, *, default_frame: str = "base", arm: Arm | None 
         frame=_frame(request, default_frame),
         noise_seed=_optional(request, "noise_seed", int),
         decode_text=_optional(request, "decode_text", bool),
+        rtc=_rtc(request),
     )
 
 
