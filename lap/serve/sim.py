@@ -48,7 +48,8 @@ class ServedChunkPolicy:
     def noise_seed(self) -> int:
         return int(np.random.SeedSequence((self._seed, self._query)).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
-    def __call__(self, obs: Observation) -> np.ndarray:
+    def __call__(self, obs: Observation, rtc: dict[str, Any] | None = None) -> np.ndarray:
+        """The chunk for `obs`; rtc: the request's real-time chunking field (docs/serving.md section 9)."""
         if obs.image_primary is None:
             raise ValueError("the served policy needs camera images: set closed_loop.render: true")
         request = make_request(
@@ -59,6 +60,8 @@ class ServedChunkPolicy:
             frame=self.frame,
             noise_seed=self.noise_seed(),
         )
+        if rtc is not None:
+            request["rtc"] = rtc
         self._query += 1
         self.last_response = self.infer(request)
         return np.asarray(self.last_response["actions"], dtype=np.float64)
