@@ -162,8 +162,10 @@ class LapModel(nn.Module):
 
         The prefix (images + prompt; any answer tokens are ignored) is encoded once into a read-only
         key/value cache; use_cache=False re-encodes it jointly with the actions at every step.
-        guide (real-time chunking, lap/model/guidance.py) pulls the chunk's first actions toward a
-        target with PiGDM guidance; it costs one backward pass through the expert per step.
+        guide (real-time chunking) pulls the chunk's first actions toward a target with PiGDM guidance:
+        v <- v - min(beta, ((1 - t)^2 + t^2) / (t (1 - t))) e^T dA_hat/dx with A_hat = x - t v and
+        e = (Y - A_hat) W, the paper's weight in this time convention (derived in lap/model/guidance.py);
+        it costs one backward pass through the expert per step.
         """
         cfg = self.config
         if not cfg.has_expert:
