@@ -75,3 +75,24 @@ def test_boundary_jerk_is_zero_on_a_constant_velocity_path():
     kink = line.copy()
     kink[5:] += 0.01
     assert boundary_jerk(kink, [5], fps=10) > 0
+
+
+def test_the_benchmark_parallel_path_gives_the_serial_outcomes():
+    """benchmarks/rtc.py's blocks on two local Ray workers give what one process gives, trial by trial (a trial
+    depends on its seed only), with the scripted expert standing in for a checkpoint."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+    from benchmarks import rtc
+    from lap.config import load_params
+
+    cfg = load_params().evaluate.closed_loop
+    blocks = rtc.plan(["scripted"], ["sync", "rtc"], [2], first_seed=7, trials=2, block_trials=1, embodiment="panda",
+                      task="lift", max_steps=30, cfg=cfg)  # fmt: skip
+    assert [(b.mode, b.delay, b.first_seed) for b in blocks] == [("sync", 0, 7), ("sync", 0, 8), ("rtc", 2, 7),
+                                                                 ("rtc", 2, 8)]  # fmt: skip
+    serial = rtc.run(blocks, executor="local", num_cpus=None)
+    parallel = rtc.run(blocks[::-1], executor="ray", num_cpus=2)  # another order: other workers per trial
+    assert serial == parallel
+    assert [o["seed"] for o in serial[("scripted", "rtc", 2)]] == [7, 8]
