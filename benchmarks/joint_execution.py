@@ -47,7 +47,7 @@ def eval_config(params: Path, trials: int) -> ClosedLoopEvalConfig:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from lap.eval.closed_loop import PolicySource, plan_blocks, run_blocks
-    from lap.eval.paired import PairedTrials
+    from lap.eval.paired import paired_outcomes
     from lap.sim.closed_loop import tracking_summary
     from lap.sim.embodiments import HELD_OUT_ARMS
 
@@ -76,13 +76,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         joint = {o.seed: o for o in by[(arm, "joint")]}
         assert set(osc) == set(joint), "the two modes ran different seeds"
         seeds = sorted(osc)
-        paired = PairedTrials(
-            trials=len(seeds),
-            challenger_successes=sum(joint[s].success for s in seeds),
-            champion_successes=sum(osc[s].success for s in seeds),
-            challenger_only=sum(joint[s].success and not osc[s].success for s in seeds),
-            champion_only=sum(osc[s].success and not joint[s].success for s in seeds),
-        )
+        paired = paired_outcomes([joint[s].success for s in seeds], [osc[s].success for s in seeds])
         arms[arm] = {
             "seen": arm not in HELD_OUT_ARMS,
             "trials": len(seeds),

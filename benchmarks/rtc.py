@@ -14,10 +14,10 @@ delay to 0), so it is run once per checkpoint and shown on every row; naive at d
 interval, no rtc field, the same chunk-selection branch), so it reuses sync's trials. ensemble and rtc at d = 0 run.
 
 The question (issue 31): at d = 4, is rtc not below sync by more than 10 points (paired, one-sided at margin 0.10:
-the lower bound of the 95% Newcombe method-10 interval of rtc - sync above -0.10, i.e. a 97.5% one-sided test),
+Tango's score test at alpha 0.05, lap.eval.paired.PairedTrials.noninferiority, as benchmarks/joint_execution.py),
 and does rtc have the lowest boundary jerk of the asynchronous modes? Per d and asynchronous mode the paired
-difference against sync on the same seeds is printed (discordant counts +new/-new, the interval, the verdict);
-every trial's outcome and the tables go to --out/rtc.json.
+difference against sync on the same seeds is printed (discordant counts +new/-new, the one-sided 95% lower bound,
+the verdict); every trial's outcome and the tables go to --out/rtc.json.
 
 Timing (2 shared cores at load 5-8, --executor ray --num-cpus 2, lap checkpoint): --trials 4 --delays 0 4, 24
 trials in 12 blocks, 174 s; --trials 30 --delays 4, 120 trials in 24 blocks, 417 s: ~60 s of start-up (Ray,
@@ -52,7 +52,8 @@ import_robosuite_quietly()
 import numpy as np  # noqa: E402
 
 from lap.config import load_params  # noqa: E402
-from lap.sim.async_run import MODES, async_rollout, paired_difference  # noqa: E402
+from lap.eval.paired import paired_outcomes  # noqa: E402
+from lap.sim.async_run import MODES, async_rollout  # noqa: E402
 
 DEFAULT_CHECKPOINTS = tuple(
     f"/tmp/fresh4/outputs/ray_results/pretrain-{method}-tiny-*/checkpoint_001500"
@@ -179,8 +180,8 @@ def tables(cells: dict, checkpoints: list[str], modes: list[str], delays: list[i
                 key = (ckpt, "sync", 0) if m == "sync" or (m == "naive" and d == 0) else (ckpt, m, d)
                 row["cells"][m] = _cell(cells[key])
                 if m != "sync" and sync is not None:
-                    pd = paired_difference([o["success"] for o in cells[key]], [o["success"] for o in sync])
-                    row["vs_sync"][m] = {**dataclasses.asdict(pd), "non_inferior": pd.non_inferior(MARGIN)}
+                    paired = paired_outcomes([o["success"] for o in cells[key]], [o["success"] for o in sync])
+                    row["vs_sync"][m] = dataclasses.asdict(paired) | paired.noninferiority(MARGIN)
             async_jerks = {m: c["jerk"] for m, c in row["cells"].items() if m != "sync" and c["jerk"] is not None}
             row["lowest_jerk_async"] = min(async_jerks, key=async_jerks.get) if async_jerks else None
             rows.append(row)
@@ -196,10 +197,14 @@ def print_tables(rows: list[dict], modes: list[str]) -> None:
             cells = [r["cells"][m] for m in modes]
             line = " ".join(f"{c['successes']:>9}/{c['trials']:<4} {c['jerk'] or float('nan'):>13.1f}" for c in cells)
             print(f"{r['delay']:>3} {line}  " + "/".join(str(c["late"]) for c in cells))
-        print(f"paired vs sync (same seeds): +new/-new discordant, diff [95% Newcombe], non-inferior at -{MARGIN:.2f}")
+        print(
+            f"paired vs sync (same seeds): +new/-new discordant, diff [one-sided 95% Tango bound, p], "
+            f"non-inferior at -{MARGIN:.2f}"
+        )
         for r in (r for r in rows if r["checkpoint"] == ckpt):
-            parts = [f"{m} +{v['new_only']}/-{v['ref_only']} {v['diff']:+.2f} [{v['lower']:+.2f}, {v['upper']:+.2f}] "
-                     f"{'NI' if v['non_inferior'] else 'not NI'}" for m, v in r["vs_sync"].items()]  # fmt: skip
+            parts = [f"{m} +{v['challenger_only']}/-{v['champion_only']} {v['difference']:+.2f} "
+                     f"[>= {v['lower_bound']:+.2f}, p {v['p_value']:.3f}] {'NI' if v['noninferior'] else 'not NI'}"
+                     for m, v in r["vs_sync"].items()]  # fmt: skip
             print(f"{r['delay']:>3}  " + "; ".join(parts) + f"; lowest async jerk: {r['lowest_jerk_async']}")
 
 

@@ -145,12 +145,24 @@ def pair_trials(challenger: ClosedLoopResult, champion: ClosedLoopResult, popula
         raise ValueError(f"challenger and champion ran different closed-loop trials (e.g. {only}); cannot pair them")
     if not mine:
         raise ValueError(f"no closed-loop trials of the {population!r} embodiments to compare")
+    keys = sorted(mine)
+    return paired_outcomes([mine[k] for k in keys], [theirs[k] for k in keys])
+
+
+def paired_outcomes(challenger: Sequence[bool], champion: Sequence[bool]) -> PairedTrials:
+    """The counts of two policies' successes on the same trials, given in the same (seed) order."""
+    if len(challenger) != len(champion) or not challenger:
+        raise ValueError(
+            "paired outcomes: expected two equally long, non-empty sequences, "
+            f"got {len(challenger)} and {len(champion)}"
+        )
+    pairs = [(bool(a), bool(b)) for a, b in zip(challenger, champion, strict=True)]
     return PairedTrials(
-        trials=len(mine),
-        challenger_successes=sum(mine.values()),
-        champion_successes=sum(theirs.values()),
-        challenger_only=sum(mine[k] and not theirs[k] for k in mine),
-        champion_only=sum(theirs[k] and not mine[k] for k in mine),
+        trials=len(pairs),
+        challenger_successes=sum(a for a, _ in pairs),
+        champion_successes=sum(b for _, b in pairs),
+        challenger_only=sum(a and not b for a, b in pairs),
+        champion_only=sum(b and not a for a, b in pairs),
     )
 
 

@@ -24,9 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
-from collections.abc import Callable, Sequence
-from statistics import NormalDist
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -182,53 +180,3 @@ def async_rollout(
         seed=seed, mode=mode, delay_steps=delay_steps, success=success, steps=step, boundary_jerk=jerk,
         num_boundaries=max(0, len(boundaries) - 1), late_steps=late,
     )  # fmt: skip
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class PairedDifference:
-    """Paired success counts of a method (new) against a reference on the same seeds, and Newcombe's interval."""
-
-    n: int
-    both: int  # both succeeded
-    new_only: int  # discordant: new succeeded, reference failed
-    ref_only: int  # discordant: reference succeeded, new failed
-    diff: float  # (new_only - ref_only) / n = rate(new) - rate(reference)
-    lower: float
-    upper: float
-
-    def non_inferior(self, margin: float) -> bool:
-        """The one-sided test at the interval's level: its lower bound above -margin."""
-        return self.lower > -margin
-
-
-def _wilson(k: int, n: int, z: float) -> tuple[float, float]:
-    p, z2 = k / n, z * z
-    centre, half = (p + z2 / (2 * n)) / (1 + z2 / n), z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
-    return centre - half, centre + half
-
-
-def paired_difference(new: Sequence[bool], ref: Sequence[bool], confidence: float = 0.95) -> PairedDifference:
-    """rate(new) - rate(ref) on paired trials with Newcombe's (1998) method 10 interval: Wilson score intervals of
-    the two rates combined with the (continuity-corrected) phi correlation of the 2x2 table."""
-    if len(new) != len(ref) or not new:
-        raise ValueError(f"paired_difference: expected equally long non-empty sequences, got {len(new)}, {len(ref)}")
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    n = len(new)
-    a = sum(bool(x) and bool(y) for x, y in zip(new, ref, strict=True))
-    b = sum(bool(x) and not bool(y) for x, y in zip(new, ref, strict=True))
-    c = sum(not bool(x) and bool(y) for x, y in zip(new, ref, strict=True))
-    d = n - a - b - c
-    z = NormalDist().inv_cdf(0.5 + confidence / 2)
-    p1, p2 = (a + b) / n, (a + c) / n
-    (l1, u1), (l2, u2) = _wilson(a + b, n, z), _wilson(a + c, n, z)
-    denom = math.sqrt((a + b) * (c + d) * (a + c) * (b + d))
-    num = a * d - b * c
-    if num > 0:
-        num = max(num - n / 2, 0.0)
-    phi = num / denom if denom > 0 else 0.0
-    delta = math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2, 0.0))
-    eps = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
-    diff = p1 - p2
-    return PairedDifference(n=n, both=a, new_only=b, ref_only=c, diff=diff, lower=max(diff - delta, -1.0),
-                            upper=min(diff + eps, 1.0))  # fmt: skip

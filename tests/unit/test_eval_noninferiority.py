@@ -46,3 +46,17 @@ def test_bad_arguments():
         _pairs(10, 0, 0).noninferiority(0.0)
     with pytest.raises(ValueError, match="delta0"):
         _pairs(10, 0, 0).tango_z(1.0)
+
+
+def test_paired_outcomes_count_the_four_cells_in_seed_order():
+    from lap.eval.paired import paired_outcomes
+
+    joint = [True, True, False, False, True]
+    osc = [True, False, True, False, False]
+    p = paired_outcomes(joint, osc)
+    assert (p.trials, p.challenger_successes, p.champion_successes) == (5, 3, 2)
+    assert (p.challenger_only, p.champion_only) == (2, 1)
+    with pytest.raises(ValueError, match="equally long, non-empty"):
+        paired_outcomes(joint, osc[:4])
+    with pytest.raises(ValueError, match="equally long, non-empty"):
+        paired_outcomes([], [])
