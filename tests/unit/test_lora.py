@@ -41,6 +41,19 @@ def _batch():
                                text_tokens=24, answer_tokens=6))  # fmt: skip
 
 
+def _train(module, optimizer, *, steps: int) -> list[float]:
+    """`steps` optimizer steps on one batch; the losses."""
+    batch, losses = _batch(), []
+    for step in range(steps):
+        torch.manual_seed(step % 2)  # the same flow times and noise every other step: a fair comparison
+        loss, _ = module(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        losses.append(loss.item())
+    return losses
+
+
 def _outputs(model, batch):
     shape = (2, model.config.action_horizon, model.config.action_dim)
     noise = torch.randn(shape, generator=torch.Generator().manual_seed(1))
@@ -69,14 +82,7 @@ def test_only_the_adapters_train_and_the_loss_falls():
     trained = {id(p) for group in optimizer.param_groups for p in group["params"]}
     assert trained == {id(p) for n, p in model.named_parameters() if lora.is_adapter(n)}
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    batch, losses = _batch(), []
-    for step in range(8):
-        torch.manual_seed(step % 2)  # the same flow times and noise every other step: a fair comparison
-        loss, _ = module(batch)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        losses.append(loss.item())
+    losses = _train(module, optimizer, steps=8)
     for name, param in model.named_parameters():
         changed = not torch.equal(param, before[name])
         assert changed == ("lora_B" in name or "lora_A" in name), name  # the base is bit-identical
@@ -170,14 +176,7 @@ def test_a_bfloat16_base_stores_its_matrices_in_bfloat16_and_only_the_adapters_t
         id(p) for n, p in model.named_parameters() if lora.is_adapter(n)
     }
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    batch, losses = _batch(), []
-    for step in range(8):
-        torch.manual_seed(step % 2)
-        loss, _ = module(batch)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        losses.append(loss.item())
+    losses = _train(module, optimizer, steps=8)
     for name, param in model.named_parameters():
         assert torch.equal(param, before[name]) != lora.is_adapter(name), name
         if lora.is_adapter(name):
