@@ -511,6 +511,7 @@ profiles:
     set:
       pretrain_seeds.runs: [lap-seed1, lap-seed2, pi05_fast-seed1, pi05_fast-seed2]
       evaluate.seed_runs: [lap-seed1, lap-seed2, pi05_fast-seed1, pi05_fast-seed2]
+      evaluate.closed_loop.seen_trials: null     # 20 per training arm, as results/seeds/ was run (the default: 10)
   scaling-cpu:
     description: >-
       the CPU model-size family (scale-s, scale-m, scale-l: token and flow validation loss against size) on the
