@@ -35,7 +35,7 @@ from lap.config import ClosedLoopEvalConfig, load_section
 
 log = logging.getLogger("benchmarks.joint_execution")
 
-DEFAULT_CHECKPOINT = "/tmp/fresh4/outputs/ray_results/pretrain-lap-tiny-*/checkpoint_001500"
+DEFAULT_CHECKPOINT = "outputs/ray_results/pretrain-lap-tiny-*/checkpoint_001500"
 MODES = ("osc", "joint")
 
 

@@ -38,8 +38,10 @@ from pipelines.evaluate import check_trial_seeds
 
 log = logging.getLogger("benchmarks.lora_vs_full")
 
-FRESH = Path("/tmp/fresh4")
-"""Where the embedded default ran (`make run`): its pretrain manifest, shards and recorded demonstrations."""
+FRESH = Path(".")
+"""Where the embedded default ran (`make run` in this checkout; the figures in docs/results.md were run against a
+fresh clone's, `--pretrain-manifest CLONE/outputs/pretrain/lap-tiny.json --shards ... --sim-dir ...`): its
+pretrain manifest, shards and recorded demonstrations."""
 
 
 def parse_args() -> argparse.Namespace:

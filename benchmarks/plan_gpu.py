@@ -10,6 +10,11 @@ by default from the device name: H100 / H200 989, A100 312). The plan leaves out
 the allocator's caching, which max_memory_allocated leaves out too.
 
     python benchmarks/plan_gpu.py [--preset lap-3b] [--micro-batch 2 8] [--steps 5] [--no-ema] [--json out.json]
+                                  [--lora-rank 16 [--lora-base-dtype bfloat16]]
+
+--lora-rank R plans and measures a LoRA fine-tune instead (finetune.lora: adapters of rank R on the default
+target_modules, float32 with their AdamW state; the base frozen in --lora-base-dtype, bfloat16 by default), on one
+rank without FSDP2 (strategy none: a frozen bfloat16 base is not sharded), as `lap plan --lora-rank` plans it.
 
 lap-3b on one 80 GB GPU peaks at AdamW's update (75 GiB with the EMA, `lap plan lap-3b --world-size 1`):
 scripts/gpu_check.sh runs it without the EMA (62.5 GiB), which leaves the CUDA context its room.
@@ -33,6 +38,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from lap.config import LoraConfig  # noqa: E402
 from lap.train.plan import StepSpec, measure_step, plan_step  # noqa: E402
 
 PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0, "A100": 312.0}
@@ -81,6 +87,10 @@ def main() -> None:
     parser.add_argument("--peak-tflops", type=float, default=None, help="dense bf16 peak of the device")
     parser.add_argument("--no-ema", action="store_true", help="without the EMA's float32 copy of the weights")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--lora-rank", type=int, default=None, help="a LoRA fine-tune of this rank (one rank, no FSDP2)"
+    )
+    parser.add_argument("--lora-base-dtype", choices=["float32", "bfloat16"], default="bfloat16")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.device == "cpu":
@@ -88,9 +98,10 @@ def main() -> None:
     peak = device_peak(args.device, args.peak_tflops)
     name = torch.cuda.get_device_name(torch.device(args.device)) if args.device.startswith("cuda") else "cpu"
     checkpointing = {"off": (False,), "on": (True,), "both": (False, True)}[args.recompute]
+    lora = None if args.lora_rank is None else LoraConfig(rank=args.lora_rank, base_dtype=args.lora_base_dtype)
     specs = [
-        StepSpec(preset=args.preset, strategy="fsdp2", world_size=1, micro_batch=micro, dtype="bfloat16",
-                 activation_checkpointing=recompute, ema=not args.no_ema)
+        StepSpec(preset=args.preset, strategy="fsdp2" if lora is None else "none", world_size=1, micro_batch=micro,
+                 dtype="bfloat16", activation_checkpointing=recompute, ema=not args.no_ema, lora=lora)
         for micro in args.micro_batch for recompute in checkpointing
     ]  # fmt: skip
     plans = plan_all(specs)  # before the real process group: each plan makes a fake one
@@ -111,7 +122,8 @@ def main() -> None:
             "samples_per_s": spec.micro_batch / measured.step_seconds, "model_flops_per_step": flops, "mfu": mfu,
         })  # fmt: skip
     torch.distributed.destroy_process_group()
-    print(f"{args.preset}, FSDP2 on one {name}, bfloat16, {args.steps} timed steps"
+    what = "FSDP2" if lora is None else f"LoRA rank {lora.rank} (base frozen in {lora.base_dtype})"
+    print(f"{args.preset}, {what} on one {name}, bfloat16, {args.steps} timed steps"
           + (f", dense bf16 peak {peak / 1e12:.0f} TFLOP/s" if peak else ""))  # fmt: skip
     print(f"{'micro':>6}{'AC':>4}{'plan GiB':>10}{'measured GiB':>14}{'plan/measured':>15}{'step s':>9}"
           f"{'samples/s':>11}{'MFU':>7}")  # fmt: skip

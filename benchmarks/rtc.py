@@ -25,7 +25,7 @@ checkpoint, SimEnv), then ~3-6 s per trial (wall, 2 workers; 3.0 s in the longer
 x 12 distinct cells x 60 = 2160 trials; 16 cells before the reuse) is ~2160 x 3.0-3.5 s = ~2 h on such a machine,
 the other checkpoints assumed as fast as lap's (serially, 16 cells: ~5 h). Runs that fit ~15 minutes on 2 cores
 (lap at d = 4 only: 4 cells x 30 trials, 7 min measured; x 60 trials, the issue's N, ~13 min estimated):
-    python benchmarks/rtc.py --checkpoints '/tmp/fresh4/outputs/ray_results/pretrain-lap-tiny-*/checkpoint_001500' \
+    python benchmarks/rtc.py --checkpoints 'outputs/ray_results/pretrain-lap-tiny-*/checkpoint_001500' \
         --delays 4 --trials 60 --num-cpus 2
 and the full table (~2 h on 2 cores):
     python benchmarks/rtc.py --num-cpus 2
@@ -56,8 +56,7 @@ from lap.eval.paired import paired_outcomes  # noqa: E402
 from lap.sim.async_run import MODES, async_rollout  # noqa: E402
 
 DEFAULT_CHECKPOINTS = tuple(
-    f"/tmp/fresh4/outputs/ray_results/pretrain-{method}-tiny-*/checkpoint_001500"
-    for method in ("lap", "pi05_fast", "pi0")
+    f"outputs/ray_results/pretrain-{method}-tiny-*/checkpoint_001500" for method in ("lap", "pi05_fast", "pi0")
 )
 MARGIN = 0.10
 """Issue 31's non-inferiority margin: rtc may be at most 10 points below sync."""

@@ -8,13 +8,15 @@
 #                                      # (default outputs/gpu_check)
 #   scripts/gpu_check.sh train [PRESET] # the training side alone (~5 min on an H100): FSDP2 steps of PRESET
 #                                      # on one GPU, bf16, with step time, MFU and peak memory next to
-#                                      # `lap plan`'s figure for the same step (benchmarks/plan_gpu.py)
+#                                      # `lap plan`'s figure for the same step (benchmarks/plan_gpu.py), and
+#                                      # the same for a LoRA fine-tune (rank 16, bf16 frozen base)
 #
 # On this workplace's device machine: carry .whl, command `bash scripts/gpu_check.sh run`.
 # `run` on a machine without CUDA is the dry run of the script itself (use PRESET=tiny there).
 set -uo pipefail
 
-WHEELS=(pydantic pydantic_core annotated-types typing-inspection websockets av google-crc32c)
+WHEELS=(pydantic pydantic_core annotated-types typing-inspection websockets av google-crc32c
+        peft accelerate transformers huggingface_hub safetensors tokenizers regex)  # peft: the LoRA plan check
 
 wheels() {
     local py=.venv/bin/python specs=()
@@ -58,6 +60,10 @@ training() {  # training PRESET: FSDP2 steps on one GPU against `lap plan` (CPU 
     fi
     step train_plan 420 python3 benchmarks/plan_gpu.py --preset "$preset" --device "$device" \
         --micro-batch "${micro[@]}" --recompute both --steps "$steps" --no-ema --json "$out/train_plan.json"
+    # A LoRA fine-tune (finetune.lora, bf16 frozen base, activation checkpointing): `lap plan --lora-rank 16`'s
+    # "planned, not verified" figure against the device (micro-batch 1 and 4 on a GPU).
+    step train_plan_lora 420 python3 benchmarks/plan_gpu.py --preset "$preset" --device "$device" \
+        --micro-batch "${micro[@]}" --recompute on --steps "$steps" --lora-rank 16 --json "$out/train_plan_lora.json"
 }
 
 train() {
