@@ -66,11 +66,10 @@ MARGIN = 0.10
 class Block:
     """Consecutive trials of one (checkpoint, mode, delay) cell: the unit a worker runs."""
 
-    checkpoint: str
-    mode: str
-    delay: int
-    first_seed: int
-    num_trials: int
+    cell: tuple[str, str, int]
+    """(checkpoint, mode, injected inference delay in control steps)."""
+    seeds: range
+    """The trials' seeds, consecutive: the same for every cell, so the cells pair up."""
     embodiment: str
     task: str
     max_steps: int
@@ -115,12 +114,13 @@ def run_block(block: Block) -> list[dict]:
 
     torch.set_num_threads(1)  # one trial stream per core
     cfg = block.cfg
-    policy = _policy(block.checkpoint, cfg.model_dump_json())
+    checkpoint, mode, delay = block.cell
+    policy = _policy(checkpoint, cfg.model_dump_json())
     env = _ENVS.get(EMBODIMENTS[block.embodiment], TASKS[block.task], image_size=cfg.image_size, fps=cfg.fps,
                     render=True)  # fmt: skip
     outs = []
-    for seed in range(block.first_seed, block.first_seed + block.num_trials):
-        o = async_rollout(env, policy, seed=seed, mode=block.mode, delay_steps=block.delay,
+    for seed in block.seeds:
+        o = async_rollout(env, policy, seed=seed, mode=mode, delay_steps=delay,
                           actions_per_query=cfg.trials.actions_per_query, max_steps=block.max_steps,
                           reset=policy.reset)  # fmt: skip
         row = dataclasses.asdict(o)
@@ -138,10 +138,8 @@ def plan(checkpoints: list[str], modes: list[str], delays: list[int], *, first_s
             cells.append((ckpt, "sync", 0))
         cells += [(ckpt, m, d) for d in delays for m in modes if m != "sync" and not (m == "naive" and d == 0)]
     return [
-        Block(
-            checkpoint=c, mode=m, delay=d, first_seed=first_seed + i, num_trials=min(block_trials, trials - i), **common
-        )  # fmt: skip
-        for c, m, d in cells
+        Block(cell=cell, seeds=range(first_seed + i, first_seed + min(i + block_trials, trials)), **common)
+        for cell in cells
         for i in range(0, trials, block_trials)
     ]
 
@@ -158,7 +156,7 @@ def run(blocks: list[Block], *, executor: str, num_cpus: int | None) -> dict[tup
             _ENVS.close()
     cells: dict[tuple[str, str, int], list[dict]] = {}
     for block, outs in zip(blocks, results, strict=True):
-        cells.setdefault((block.checkpoint, block.mode, block.delay), []).extend(outs)
+        cells.setdefault(block.cell, []).extend(outs)
     return {key: sorted(outs, key=lambda o: o["seed"]) for key, outs in cells.items()}
 
 
@@ -240,7 +238,7 @@ def main() -> None:
     start = time.perf_counter()
     cells = run(blocks, executor=args.executor, num_cpus=args.num_cpus)
     wall = time.perf_counter() - start
-    trials = sum(b.num_trials for b in blocks)
+    trials = sum(len(b.seeds) for b in blocks)
     print(f"{trials} trials in {len(blocks)} blocks, {wall:.0f} s wall ({args.executor}, {args.num_cpus} cpus)")
     rows = tables(cells, checkpoints, modes, args.delays)
     print_tables(rows, modes)

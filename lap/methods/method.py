@@ -51,16 +51,14 @@ class Method:
     """One line: what the method trains."""
     vlm_target: Literal["text", "ids", "none"]
     """What the VLM is supervised with: answer text, answer token ids, or nothing (no cross-entropy)."""
-    has_expert: bool
-    """A flow-matching action expert is trained (and samples the served chunk)."""
-    insulate_by_default: bool
-    """Knowledge insulation when model.knowledge_insulation is unset (ModelConfig.insulate)."""
-    answer_tokens: int
-    """Supervised answer tokens per sample (EOS included) the memory plan (lap.train.plan) assumes when not
-    given: a LAP language-action of 3-4 clauses and the gripper, FAST tokens of a 16 x 7 chunk, none for pi0,
-    70 VLA-0 integers with their spaces."""
     make_target: Callable[[TargetInputs], TargetFormat]
     """The VLM target format the collator writes (lap.methods.registry.make_target_format)."""
+    has_expert: bool = True
+    """A flow-matching action expert is trained (and samples the served chunk)."""
+    answer_tokens: int = 0
+    """Supervised answer tokens per sample (EOS included) the memory plan (lap.train.plan) assumes when not
+    given: a LAP language-action of 3-4 clauses and the gripper, FAST tokens of a 16 x 7 chunk, 70 VLA-0
+    integers with their spaces; 0 exactly when the VLM gets no cross-entropy (checked)."""
     vqa_rows: bool = False
     """The loader keeps the shards' VQA rows (co-training; lap.train.inputs)."""
     find_unused_parameters: bool = False
@@ -75,7 +73,20 @@ class Method:
     reference_overrides: Mapping[str, Any] | None = None
     """Model keys language_action.convention reference requires of this method (the reference's replica)."""
 
+    def __post_init__(self) -> None:
+        if (self.answer_tokens > 0) != self.has_ce:
+            raise ValueError(
+                f"method {self.name!r}: answer_tokens {self.answer_tokens} with vlm_target {self.vlm_target!r} "
+                "(expected > 0 exactly when the VLM gets cross-entropy)"
+            )
+
     @property
     def has_ce(self) -> bool:
         """The VLM is supervised with cross-entropy on answer tokens."""
         return self.vlm_target != "none"
+
+    @property
+    def insulate_by_default(self) -> bool:
+        """Knowledge insulation when model.knowledge_insulation is unset (ModelConfig.insulate): on where the VLM
+        has a cross-entropy to keep and an expert whose gradient could erode it (the paper's LAP and pi0.5)."""
+        return self.has_ce and self.has_expert

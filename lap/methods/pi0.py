@@ -16,9 +16,6 @@ METHOD = Method(
     name="pi0",
     summary="expert only",
     vlm_target="none",
-    has_expert=True,
-    insulate_by_default=False,
-    answer_tokens=0,
     make_target=lambda inputs: NoTarget(),
     find_unused_parameters=True,  # the LM head gets no gradient
 )

@@ -97,7 +97,6 @@ METHOD = Method(
     summary="VLM only, digit targets decoded autoregressively",
     vlm_target="text",
     has_expert=False,
-    insulate_by_default=False,
     answer_tokens=300,
     make_target=_target,
     answer_chunks=answer_chunks,

@@ -90,8 +90,9 @@ def test_the_benchmark_parallel_path_gives_the_serial_outcomes():
     cfg = load_params().evaluate.closed_loop
     blocks = rtc.plan(["scripted"], ["sync", "rtc"], [2], first_seed=7, trials=2, block_trials=1, embodiment="panda",
                       task="lift", max_steps=30, cfg=cfg)  # fmt: skip
-    assert [(b.mode, b.delay, b.first_seed) for b in blocks] == [("sync", 0, 7), ("sync", 0, 8), ("rtc", 2, 7),
-                                                                 ("rtc", 2, 8)]  # fmt: skip
+    assert [(b.cell[1:], b.seeds) for b in blocks] == [
+        (("sync", 0), range(7, 8)), (("sync", 0), range(8, 9)), (("rtc", 2), range(7, 8)), (("rtc", 2), range(8, 9))
+    ]  # fmt: skip
     serial = rtc.run(blocks, executor="local", num_cpus=None)
     parallel = rtc.run(blocks[::-1], executor="ray", num_cpus=2)  # another order: other workers per trial
     assert serial == parallel

@@ -84,6 +84,13 @@ def test_the_model_reads_its_facts_from_the_method():
     }
 
 
+def test_answer_tokens_go_with_a_cross_entropy():
+    with pytest.raises(ValueError, match="'toy_ce': answer_tokens 0 with vlm_target 'text'"):
+        dataclasses.replace(lap.METHOD, name="toy_ce", answer_tokens=0)
+    with pytest.raises(ValueError, match="'toy_none': answer_tokens 8 with vlm_target 'none'"):
+        dataclasses.replace(pi0.METHOD, name="toy_none", answer_tokens=8)
+
+
 def test_a_registered_method_is_a_valid_variant():
     toy = registry.register(dataclasses.replace(pi0.METHOD, name="toy_flow", summary="a test's flow-only method"))
     try:
