@@ -13,11 +13,19 @@ its lower confidence bound; and the end-effector tracking of the joint mode (com
 step against the grip site's pose after it, base frame): RMS and max, mm, over all executed steps, over the
 successful trials' steps, and over the steps whose target the IK reached (lap.sim.closed_loop.REACHED_MM: a
 target past a joint limit is not) and of those over the steps without contact between the robot and anything
-else (a target pressed into the table or the cube is blocked by it, and no controller tracks it). Writes everything,
-with every trial, as JSON to --out.
+else (a target pressed into the table or the cube is blocked by it, and no controller tracks it); and over every
+step, the joint path: the achieved pose against the forward kinematics of the joint target sent (what the joint
+controller was asked for, whether or not the IK reached the policy's target).
+
+Both modes run under the same safety box (--workspace): "table" (the default), lap.sim.env.SimEnv.table_workspace,
+the grip site at least --table-clearance (15 mm, less than the cube's 20 mm half size, so a grasp at the cube's
+centre stays allowed) above the table top and x, y within --table-margin (8 cm) of the cube's placement range and
+the start pose, as a deployment's box keeps a gripper off its table; "params" (params.yaml's wide box, +-1 m, which
+lets the policy press targets into the table: the first run of this benchmark). Writes everything, with every
+trial, as JSON to --out.
 
     python benchmarks/joint_execution.py [--checkpoint DIR] [--trials 60] [--arms panda ur5e] \\
-        [--executor ray] [--num-cpus N] [--out outputs/benchmarks/joint_execution.json]
+        [--workspace table] [--seed N] [--executor ray] [--num-cpus N] [--out outputs/benchmarks/joint_execution.json]
 """
 
 from __future__ import annotations
@@ -39,10 +47,27 @@ DEFAULT_CHECKPOINT = "outputs/ray_results/pretrain-lap-tiny-*/checkpoint_001500"
 MODES = ("osc", "joint")
 
 
-def eval_config(params: Path, trials: int) -> ClosedLoopEvalConfig:
-    """evaluate.closed_loop of params.yaml (defaults when absent), no videos; execution set per mode later."""
+def eval_config(params: Path, trials: int, seed: int | None = None) -> ClosedLoopEvalConfig:
+    """evaluate.closed_loop of params.yaml (defaults when absent), no videos; execution set per mode later; `seed`
+    replaces the first trial seed (a tuning seed for a lever's check; the default is the test seeds)."""
     cfg = load_section("evaluate", params).closed_loop if params.is_file() else ClosedLoopEvalConfig()
-    return cfg.model_copy(update={"trials": cfg.trials.model_copy(update={"num_videos": 0, "num_trials": trials})})
+    update: dict[str, Any] = {"num_videos": 0, "num_trials": trials}
+    if seed is not None:
+        update["seed"] = seed
+    return cfg.model_copy(update={"trials": cfg.trials.model_copy(update=update)})
+
+
+def table_box(arm: str, clearance_m: float, margin_m: float, ceiling_m: float) -> tuple[list[float], list[float]]:
+    """The arm's safety box around the lift task's table region (lap.sim.env.SimEnv.table_workspace)."""
+    from lap.sim.embodiments import EMBODIMENTS
+    from lap.sim.env import SimEnv
+    from lap.sim.tasks import TASKS
+
+    env = SimEnv(EMBODIMENTS[arm], TASKS["lift"], render=False)
+    try:
+        return env.table_workspace(clearance_m, margin_m, ceiling_m)
+    finally:
+        env.close()
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -55,15 +80,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not matches:
         raise SystemExit(f"no checkpoint matches {args.checkpoint}")
     checkpoint = matches[-1]
-    base = eval_config(args.params, args.trials)
+    base = eval_config(args.params, args.trials, args.seed)
     source = PolicySource(checkpoint=checkpoint)
-    pairs = [(arm, arm not in HELD_OUT_ARMS) for arm in args.arms]
-    blocks = []
-    for mode in MODES:
-        cfg = base.model_copy(update={"trials": base.trials.model_copy(update={"execution": mode})})
-        blocks += [
-            (mode, b) for b in plan_blocks(f"lap-{mode}", source, cfg, embodiments=pairs, num_trials=args.trials)
-        ]
+    blocks, boxes = [], {}
+    for arm in args.arms:
+        safety = base.safety
+        if args.workspace == "table":
+            low, high = table_box(arm, args.table_clearance, args.table_margin, base.safety.workspace_max[2])
+            safety = safety.model_copy(update={"workspace_min": low, "workspace_max": high})
+        boxes[arm] = {"workspace_min": safety.workspace_min, "workspace_max": safety.workspace_max}
+        for mode in MODES:
+            trials = base.trials.model_copy(update={"execution": mode})
+            cfg = base.model_copy(update={"trials": trials, "safety": safety})
+            blocks += [
+                (mode, b)
+                for b in plan_blocks(
+                    f"lap-{mode}", source, cfg, embodiments=[(arm, arm not in HELD_OUT_ARMS)], num_trials=args.trials
+                )
+            ]
     start = time.perf_counter()
     outcomes = run_blocks([b for _, b in blocks], executor=args.executor, num_cpus=args.num_cpus, progress=True)
     wall = time.perf_counter() - start
@@ -99,6 +133,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "actions_per_query": base.trials.actions_per_query,
         "margin": args.margin,
         "alpha": args.alpha,
+        "workspace": args.workspace,
+        "boxes": boxes,
         "wall_seconds": round(wall, 1),
         "arms": arms,
     }
@@ -119,11 +155,17 @@ def report(result: dict[str, Any]) -> str:
             f"{r['paired']['champion_only']:>3} {ni['difference']:>+6.2f} {ni['lower_bound']:>+7.3f} "
             f"{ni['p_value']:>7.4f} {'yes' if ni['noninferior'] else 'no':>4}"
         )
+    for arm, box in result.get("boxes", {}).items():
+        lines.append(
+            f"{arm} safety box ({result.get('workspace')}), base frame, m: "
+            f"{box['workspace_min']} .. {box['workspace_max']}"
+        )
     lines.append("b: joint-only successes, c: osc-only; LB: one-sided (1 - alpha) Tango lower bound on the difference")
     lines.append("joint execution tracking, base frame, mm (reached: steps whose target the IK reached within 1 mm;")
-    lines.append("free: reached, the robot touching nothing outside itself before and after the step)")
+    lines.append("free: reached, the robot touching nothing outside itself before and after the step;")
+    lines.append("joint path: every step, the achieved pose against the forward kinematics of the joint target sent)")
     lines.append(f"{'arm':<8} {'trials':<10} {'steps':>6} {'rms':>7} {'max':>7} {'reached':>8} {'rms':>7} {'max':>7} "
-                 f"{'free':>6} {'rms':>7} {'max':>7}")  # fmt: skip
+                 f"{'free':>6} {'rms':>7} {'max':>7} {'path rms':>9} {'max':>7}")  # fmt: skip
     for arm, r in result["arms"].items():
         for which, t in r["tracking"].items():
             if t is not None:
@@ -131,7 +173,8 @@ def report(result: dict[str, Any]) -> str:
                     f"{arm:<8} {which:<10} {t['steps']:>6} {t['position_rms_mm']:>7.2f} {t['position_max_mm']:>7.2f} "
                     f"{t['reached_steps']:>8} {t['reached_position_rms_mm']:>7.2f} "
                     f"{t['reached_position_max_mm']:>7.2f} "
-                    f"{t['free_steps']:>6} {t['free_position_rms_mm']:>7.2f} {t['free_position_max_mm']:>7.2f}"
+                    f"{t['free_steps']:>6} {t['free_position_rms_mm']:>7.2f} {t['free_position_max_mm']:>7.2f} "
+                    f"{t['joint_path_rms_mm']:>9.2f} {t['joint_path_max_mm']:>7.2f}"
                 )
     return "\n".join(lines)
 
@@ -141,8 +184,15 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="checkpoint directory (a glob: the last)")
     parser.add_argument("--trials", type=int, default=60, help="paired trials per arm")
     parser.add_argument("--arms", nargs="+", default=["panda", "ur5e"])
+    parser.add_argument("--seed", type=int, default=None, help="first trial seed (default: the test seeds)")
     parser.add_argument("--margin", type=float, default=0.10)
     parser.add_argument("--alpha", type=float, default=0.05)
+    parser.add_argument(
+        "--workspace", choices=["table", "params"], default="table",
+        help="safety box of both modes: table (SimEnv.table_workspace) or params.yaml's wide box",
+    )  # fmt: skip
+    parser.add_argument("--table-clearance", type=float, default=0.015, help="grip site above the table top, m")
+    parser.add_argument("--table-margin", type=float, default=0.08, help="x, y beyond the cube's placement, m")
     parser.add_argument("--executor", choices=["ray", "local"], default="ray")
     parser.add_argument("--num-cpus", type=int, default=None, help="local Ray's CPUs (default every core)")
     parser.add_argument("--params", type=Path, default=Path("params.yaml"), help="evaluate.closed_loop settings")

@@ -68,10 +68,17 @@ class Tracking:
     free_steps: int | None = None  # reached, and the robot touched nothing outside itself before or after the step
     free_position_rms_mm: float | None = None
     free_position_max_mm: float | None = None
+    joint_path_rms_mm: float | None = None  # the achieved pose against the forward kinematics of the joint target
+    joint_path_max_mm: float | None = None  # sent (execution "joint"): the controller's part, whatever the IK reached
 
     @classmethod
     def from_errors(
-        cls, pos_err_m: list[float], rot_err_rad: list[float], ik_err_m: list[float], contact: list[bool] | None = None
+        cls,
+        pos_err_m: list[float],
+        rot_err_rad: list[float],
+        ik_err_m: list[float],
+        contact: list[bool] | None = None,
+        joint_path_err_m: list[float] | None = None,
     ) -> Tracking:
         pos, rot = np.asarray(pos_err_m) * 1000.0, np.degrees(np.asarray(rot_err_rad))
         out = {}
@@ -90,6 +97,9 @@ class Tracking:
                 "free_position_rms_mm": _rms(free),
                 "free_position_max_mm": float(free.max()) if len(free) else 0.0,
             }
+        if joint_path_err_m:
+            path = np.asarray(joint_path_err_m) * 1000.0
+            out |= {"joint_path_rms_mm": _rms(path), "joint_path_max_mm": float(path.max())}
         return cls(
             steps=len(pos),
             position_rms_mm=_rms(pos),
@@ -107,23 +117,36 @@ def _rms(x: np.ndarray) -> float:
 @dataclasses.dataclass
 class TrackingLog:
     """Per executed step: position (m) and rotation (rad) error of the achieved pose against its target, and the
-    IK residual of the step's joint target (execution "joint")."""
+    IK residual of the step's joint target and the achieved position against that target's forward kinematics
+    (execution "joint")."""
 
     position_m: list[float] = dataclasses.field(default_factory=list)
     rotation_rad: list[float] = dataclasses.field(default_factory=list)
     ik_position_m: list[float] = dataclasses.field(default_factory=list)
     contact: list[bool] = dataclasses.field(default_factory=list)
+    joint_path_m: list[float] = dataclasses.field(default_factory=list)
 
-    def record(self, env: SimEnv, pos: np.ndarray, rot: np.ndarray, ik_error_m: float | None = None) -> None:
+    def record(
+        self,
+        env: SimEnv,
+        pos: np.ndarray,
+        rot: np.ndarray,
+        ik_error_m: float | None = None,
+        joint_target_pos: np.ndarray | None = None,
+    ) -> None:
         ee_pos, ee_rot = env.ee_pose()  # reads the simulator state only
         self.position_m.append(float(np.linalg.norm(ee_pos - pos)))
+        if joint_target_pos is not None:
+            self.joint_path_m.append(float(np.linalg.norm(ee_pos - joint_target_pos)))
         self.rotation_rad.append(float(np.linalg.norm(matrix_to_axis_angle(rot.T @ ee_rot))))
         self.contact.append(env.robot_in_contact())
         if ik_error_m is not None:
             self.ik_position_m.append(float(ik_error_m))
 
     def summary(self) -> Tracking:
-        return Tracking.from_errors(self.position_m, self.rotation_rad, self.ik_position_m, self.contact)
+        return Tracking.from_errors(
+            self.position_m, self.rotation_rad, self.ik_position_m, self.contact, self.joint_path_m
+        )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -237,7 +260,8 @@ def rollout(
                 env.step(*perturb(obs.step + k, pos_H3[k], rot_H33[k]), bool(open_H[k]))
             if tracking is not None:
                 ik_error = solution.position_error_m_H[k] if joint_H is not None else None
-                tracking.record(env, pos_H3[k], rot_H33[k], ik_error)
+                joint_pos = env.arm.forward(joint_H[k])[0] if joint_H is not None else None
+                tracking.record(env, pos_H3[k], rot_H33[k], ik_error, joint_pos)
             success = env.success()
             if on_step is not None:
                 on_step(current, command)
@@ -421,6 +445,12 @@ def tracking_summary(outcomes: Sequence[TrialOutcome]) -> dict[str, Any] | None:
             "free_steps": sum(t.free_steps for t in reached),
             "free_position_rms_mm": _pooled_rms([(t.free_position_rms_mm, t.free_steps) for t in reached]),
             "free_position_max_mm": max(t.free_position_max_mm for t in reached),
+        }
+    paths = [t for t in tracked if t.joint_path_rms_mm is not None]
+    if paths:
+        out |= {
+            "joint_path_rms_mm": _pooled_rms([(t.joint_path_rms_mm, t.steps) for t in paths]),
+            "joint_path_max_mm": max(t.joint_path_max_mm for t in paths),
         }
     return out
 

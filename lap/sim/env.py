@@ -360,6 +360,22 @@ class SimEnv:
         """World pose of the robot base frame: position [3], rotation [3, 3]."""
         return self._d.xpos[self._base_body].copy(), self._d.xmat[self._base_body].reshape(3, 3).copy()
 
+    def table_workspace(self, clearance_m: float, margin_m: float, ceiling_m: float) -> tuple[list[float], list[float]]:
+        """A safety box (SafetyConfig.workspace_min / _max, base frame) around this task's table region: the grip
+        site at least `clearance_m` above the table top, x and y within `margin_m` of the cube's placement range
+        (and of the start pose); the top at `ceiling_m`. What a deployment's box does on a real
+        table: targets pressed into the table or past the task's reach are clipped before any controller sees
+        them."""
+        base_pos, base_rot = self.base_pose()
+        place = self.task.cube
+        corners = np.array([[x, y, 0.0] for x in place.x for y in place.y]) + scenes.TABLE_TOP
+        xy = (corners - base_pos) @ base_rot  # rows: base_rot.T @ (corner - base_pos)
+        if self.embodiment.start_pos is not None:
+            xy = np.vstack([xy, np.asarray(self.embodiment.start_pos, dtype=np.float64)])
+        top = float((base_rot.T @ (scenes.TABLE_TOP - base_pos))[2])
+        low, high = xy[:, :2].min(axis=0) - margin_m, xy[:, :2].max(axis=0) + margin_m
+        return [float(low[0]), float(low[1]), top + clearance_m], [float(high[0]), float(high[1]), ceiling_m]
+
     def _to_base(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         base_pos, base_rot = self.base_pose()
         return base_rot.T @ (pos - base_pos), base_rot.T @ rot

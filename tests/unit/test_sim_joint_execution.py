@@ -73,6 +73,22 @@ def test_tracking_separates_the_steps_whose_target_the_ik_reached():
     pooled = tracking_summary([_Outcome(), _Outcome()])
     assert (pooled["steps"], pooled["reached_steps"]) == (6, 4)
     assert pooled["reached_position_rms_mm"] == pytest.approx(t.reached_position_rms_mm)
+    assert "joint_path_rms_mm" not in pooled and t.joint_path_rms_mm is None
+
+
+def test_tracking_of_the_joint_path_is_the_controllers_part():
+    from lap.sim.closed_loop import Tracking, tracking_summary
+
+    # an unreachable target (50 mm IK residual) the controller followed to within 1 mm of the joint target's pose
+    t = Tracking.from_errors([0.001, 0.05], [0.0, 0.0], [0.0002, 0.049], None, [0.001, 0.001])
+    assert t.position_max_mm == pytest.approx(50.0)
+    assert (t.joint_path_rms_mm, t.joint_path_max_mm) == (pytest.approx(1.0), pytest.approx(1.0))
+
+    class _Outcome:
+        tracking = t
+
+    pooled = tracking_summary([_Outcome()] * 2)
+    assert (pooled["joint_path_rms_mm"], pooled["joint_path_max_mm"]) == (pytest.approx(1.0), pytest.approx(1.0))
 
 
 def test_the_joint_controller_config_and_its_errors():
@@ -111,3 +127,20 @@ def test_step_joints_needs_joint_execution():
         env.reset(0)
         with pytest.raises(ValueError, match="step_joints needs execution 'joint'"):
             env.step_joints(np.zeros(7), True)
+
+
+def test_the_table_box_keeps_the_grip_site_off_the_table_and_holds_every_start():
+    env = _env("osc")
+    try:
+        low, high = env.table_workspace(0.015, 0.08, 1.5)
+        for seed in range(3):
+            obs = env.reset(seed)
+            cube = env.objects()["cube"]
+            bottom = cube.pos[2] - cube.half_size[2]  # placed a few mm above the table top at reset
+            assert 0.0 <= bottom - (low[2] - 0.015) < 0.006
+            assert low[2] < cube.pos[2]  # a grasp at the cube's centre stays inside
+            assert np.all(cube.pos[:2] > np.array(low[:2]) + 0.07) and np.all(cube.pos[:2] < np.array(high[:2]) - 0.07)
+            assert np.all(obs.ee_pos > np.array(low)) and np.all(obs.ee_pos < np.array(high))  # the start pose
+        assert high[2] == 1.5
+    finally:
+        env.close()
