@@ -176,6 +176,7 @@ stages:
       - lap/data/readers/jsonfile.py
       - lap/data/readers/lerobot.py
       - lap/data/readers/lerobot_format.py
+      - lap/data/readers/variety.py
       - lap/data/table.py
       - lap/data/video.py
       - lap/data/writers/__init__.py

@@ -222,6 +222,11 @@ sim:
     translation_m: 0.0          # off in the default: at 1 cm / 3 degrees lap's language-actions pointed the right
     rotation_deg: 0.0           # way 0.78 / 0.69 of the time (seen / held out), recorded clean 0.92 / 0.83, with
     correlation_s: 0.5          # the same closed loop (docs/experiments.md, "Demonstrator noise")
+  variety:                      # per-episode training variety of the training arms (off: the nominal robots;
+    grippers: {}                # docs/sim.md, "Training variety"): arm -> grippers drawn, e.g. {panda: [PandaGripper, RethinkGripper]}
+    camera_offset_m: 0.0        # max |offset| of the wrist camera per axis, m (uniform)
+    camera_tilt_deg: 0.0        # max tilt of the wrist camera about its x and y axes, degrees (uniform)
+    link_colours: false         # jitter the rgb of the arm's links
   image_size: 64                # the CPU presets train at 64x64
   fps: 10                       # control = recording rate (divides the 500 Hz physics)
   seed: 0

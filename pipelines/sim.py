@@ -48,6 +48,7 @@ class BlockJob:
     seed: int
     max_failure_rate: float
     noise: dict[str, float] | None = None  # sim.demo_noise's fields (training arms only)
+    variety: dict[str, Any] | None = None  # sim.variety's fields (training arms only)
 
 
 def list_jobs(cfg: SimConfig) -> list[BlockJob]:
@@ -66,6 +67,7 @@ def list_jobs(cfg: SimConfig) -> list[BlockJob]:
             seed=cfg.seed,
             max_failure_rate=cfg.max_failure_rate,
             noise=None if held_out else cfg.demo_noise.model_dump(),
+            variety=None if held_out else cfg.variety.model_dump(mode="json"),
         )
         for emb, held_out, n in roles
         for task in cfg.tasks
@@ -82,7 +84,7 @@ def record_job(job: BlockJob) -> dict[str, Any]:
     from lap.sim import import_robosuite_quietly
 
     import_robosuite_quietly()
-    from lap.sim.config import DemoNoiseConfig
+    from lap.sim.config import DemoNoiseConfig, VarietyConfig
     from lap.sim.embodiments import get_embodiment
     from lap.sim.recorder import record_block
     from lap.sim.tasks import get_task
@@ -98,6 +100,7 @@ def record_job(job: BlockJob) -> dict[str, Any]:
         seed=job.seed,
         max_failure_rate=job.max_failure_rate,
         noise=DemoNoiseConfig(**job.noise) if job.noise else None,
+        variety=VarietyConfig(**job.variety) if job.variety else None,
     )
     return {**dataclasses.asdict(stats), "expert_success_rate": stats.expert_success_rate}
 

@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from lap.sections import FieldError, Section
-from lap.sim.embodiments import EMBODIMENTS, HELD_OUT_ARMS, TRAINING_ARMS
+from lap.sim.embodiments import EMBODIMENTS, GRIPPERS, HELD_OUT_ARMS, TRAINING_ARMS
 from lap.sim.tasks import TASKS
 
 
@@ -63,6 +63,28 @@ class DemoNoiseConfig(Section):
         return self.translation_m > 0 or self.rotation_deg > 0
 
 
+class VarietyConfig(Section):
+    """Per-episode training variety of the training arms' demonstrations (lap/sim/variety.py draws it from each
+    episode's seed, on a stream of its own): the gripper model, the wrist camera's pose and the arm's link colours.
+    Every field at its "none" value (the default) records the catalogue's nominal robot, bit-identical to a
+    recording without this section; held-out arms are always recorded nominal."""
+
+    grippers: dict[str, tuple[str, ...]] = {}
+    """Training arm -> robosuite gripper classes (lap/sim/embodiments.py GRIPPERS) drawn uniformly per episode, e.g.
+    {panda: [PandaGripper, RethinkGripper]}. An arm not listed keeps its own gripper. A gripper that a held-out
+    embodiment carries is refused: the held-out robots must stay unseen in their gripper."""
+    camera_offset_m: float = Field(0.0, ge=0, le=0.03)
+    """Largest offset of the wrist camera's position per axis (its parent body frame), m, drawn uniformly."""
+    camera_tilt_deg: float = Field(0.0, ge=0, le=20)
+    """Largest tilt of the wrist camera about its own x and y axes, degrees, each drawn uniformly."""
+    link_colours: bool = False
+    """Jitter the rgb of the arm's link geoms per episode (one draw per link body, +-LINK_JITTER per channel)."""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.grippers) or self.camera_offset_m > 0 or self.camera_tilt_deg > 0 or self.link_colours
+
+
 class SimConfig(Section):
     out_dir: str = "data/sim"
     """One LeRobot v3.0 dataset per (embodiment, task), <out_dir>/<embodiment>__<task>/, and manifest.json."""
@@ -88,6 +110,9 @@ class SimConfig(Section):
     demo_noise: DemoNoiseConfig = DemoNoiseConfig()
     """Demonstrator noise on the training arms' recordings (held-out arms are recorded clean: they are the
     evaluation and fine-tuning data)."""
+    variety: VarietyConfig = VarietyConfig()
+    """Per-episode gripper, wrist camera and link colour variety of the training arms (off in the default;
+    docs/sim.md, "Training variety")."""
     executor: Literal["ray", "local"] = "ray"
     """ray: one Ray task per (embodiment, task) block (the cluster when RAY_ADDRESS is set); local: this process."""
     num_cpus: int | None = Field(None, ge=1)
@@ -104,4 +129,27 @@ class SimConfig(Section):
             raise FieldError("image_size", f"image_size must be even (video), got {self.image_size}")
         if 500 % self.fps:
             raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
+        check_variety_grippers(self.variety, self.training_embodiments, self.held_out_embodiments)
         return self
+
+
+def check_variety_grippers(variety: VarietyConfig, training: tuple[str, ...], held_out: tuple[str, ...]) -> None:
+    """variety.grippers names training arms and catalogue grippers, none of them a held-out embodiment's."""
+    held_out_grippers: dict[str, list[str]] = {}
+    for name in held_out:
+        held_out_grippers.setdefault(EMBODIMENTS[name].gripper.model, []).append(name)
+    for arm, models in variety.grippers.items():
+        field = f"variety.grippers.{arm}"
+        if arm not in training:
+            raise FieldError(field, f"{arm!r} is not a training embodiment; expected one of {', '.join(training)}")
+        if not models:
+            raise FieldError(field, "expected at least one gripper (leave the arm out to keep its own)")
+        for model in models:
+            if model not in GRIPPERS:
+                raise FieldError(field, f"unknown gripper {model!r}; known: {', '.join(GRIPPERS)}")
+            if model in held_out_grippers:
+                raise FieldError(
+                    field,
+                    f"{model} is the gripper of held-out embodiments {held_out_grippers[model]}; training "
+                    "grippers must differ from every held-out robot's",
+                )

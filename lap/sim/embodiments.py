@@ -143,6 +143,10 @@ RETHINK_GRIPPER = GripperSpec(model="RethinkGripper", joint="l_finger_joint", q_
 ROBOTIQ85_GRIPPER = GripperSpec(model="Robotiq85Gripper", joint="finger_joint", q_open=-0.027, q_closed=0.44)
 ROBOTIQ140_GRIPPER = GripperSpec(model="Robotiq140Gripper", joint="finger_joint", q_open=0.014, q_closed=0.49)
 XARM_GRIPPER = GripperSpec(model="XArm7Gripper", joint="left_driver_joint", q_open=0.04, q_closed=0.81)
+GRIPPERS: dict[str, GripperSpec] = {
+    g.model: g for g in (PANDA_GRIPPER, RETHINK_GRIPPER, ROBOTIQ85_GRIPPER, ROBOTIQ140_GRIPPER, XARM_GRIPPER)
+}
+"""Every gripper the catalogue can mount, by robosuite class (sim.variety.grippers draws from these)."""
 
 _ENTRIES = (
     Embodiment(

@@ -57,8 +57,12 @@ JOINT_DAMPING_RATIO = 1.0
 JOINT_MAX_VELOCITY = 2.0
 """rad/s per joint the IK's targets may use (lap.serve.ik max_step = 2.0 / fps): below every catalogue arm's
 rating (Panda 2.175-2.61, UR5e 3.14), far above what the policies command."""
-_START_JOINTS: dict[tuple[str, tuple[float, ...]], np.ndarray] = {}
-"""Solved start joints per (embodiment, start position): one solve per process."""
+_START_JOINTS: dict[tuple[str, str, tuple[float, ...]], np.ndarray] = {}
+"""Solved start joints per (embodiment, gripper, start position): one solve per process."""
+LINK_JITTER = 0.25
+"""Largest change of each rgb channel of a link's colour under sim.variety.link_colours (colours clip to [0, 1])."""
+_DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
+"""MuJoCo's default geom rgba: a geom with a material and this rgba is drawn in the material's colour."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -186,6 +190,10 @@ class SimEnv:
         for name in self.raw.observation_names:
             self.raw.modify_observable(name, "enabled", False)
         self._apply_model_fixes()
+        wrist = self._m.camera(embodiment.wrist_camera.name).id
+        self._wrist_nominal = (wrist, self._m.cam_pos[wrist].copy(), self._m.cam_quat[wrist].copy())
+        self._link_geoms = self._arm_visual_geoms()
+        self._link_rgba_nominal = self._m.geom_rgba[self._link_geoms].copy()
         self._step = 0
         self._instruction = task.instruction
         self._nominal: dict[str, ObjectState] = {}
@@ -237,7 +245,7 @@ class SimEnv:
     def _start_joints(self, start_pos: np.ndarray) -> np.ndarray:
         """Arm joints that put the grip site at `start_pos` (base frame) pointing straight down at the home yaw
         (damped least squares from robosuite's home joints); cached per (embodiment, start)."""
-        key = (self.embodiment.name, tuple(start_pos))
+        key = (self.embodiment.name, self.embodiment.gripper.model, tuple(start_pos))
         if key not in _START_JOINTS:
             _START_JOINTS[key] = self._solve_start(start_pos)
         return _START_JOINTS[key].copy()
@@ -270,6 +278,58 @@ class SimEnv:
             f"{self.embodiment.name}: no joint solution puts the grip site at start_pos {start_pos.tolist()} "
             f"(residual {np.linalg.norm(err[:3]) * 1000:.1f} mm, {np.degrees(np.linalg.norm(err[3:])):.1f} deg)"
         )
+
+    def _arm_visual_geoms(self) -> np.ndarray:
+        """Visual geoms (robosuite's group 1, or ARM_GEOM_GROUP once moved there) of the arm's links: the robot0_
+        bodies (the gripper's are gripper0_, the mount's mount0_)."""
+        out = []
+        for gid in range(self._m.ngeom):
+            name = mujoco.mj_id2name(self._m, mujoco.mjtObj.mjOBJ_BODY, int(self._m.geom_bodyid[gid])) or ""
+            if name.startswith("robot0_") and self._m.geom_group[gid] in (1, ARM_GEOM_GROUP):
+                out.append(gid)
+        return np.array(out, dtype=np.int64)
+
+    def _link_rgba(self) -> np.ndarray:
+        """float32 [G, 4]: the colour each arm link geom is drawn in (its material's where its rgba is the default)."""
+        rgba = self._m.geom_rgba[self._link_geoms].copy()
+        for k, gid in enumerate(self._link_geoms):
+            mat = int(self._m.geom_matid[gid])
+            if mat >= 0 and np.array_equal(rgba[k], _DEFAULT_GEOM_RGBA):
+                rgba[k] = self._m.mat_rgba[mat]
+        return rgba
+
+    def link_rgba_mean(self) -> np.ndarray:
+        """float64 [4]: the mean drawn colour of the arm's link geoms (what sim.variety.link_colours changes)."""
+        return self._link_rgba().astype(np.float64).mean(axis=0)
+
+    def apply_variety(
+        self,
+        camera_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        camera_tilt_deg: tuple[float, float] = (0.0, 0.0),
+        link_colour_seed: int | None = None,
+    ) -> None:
+        """Move the wrist camera by an offset (its parent body frame, m) and turn it about its own x then y axis
+        (degrees) from its catalogue pose, and jitter the arm's link colours (one rgb draw per link body from
+        `link_colour_seed`, None: the model's own). The model keeps it until the next call; zeros and None
+        restore the catalogue's model exactly (lap/sim/variety.py draws the values)."""
+        cid, pos, quat = self._wrist_nominal
+        self._m.cam_pos[cid] = pos + np.asarray(camera_offset_m, dtype=np.float64) if any(camera_offset_m) else pos
+        if any(camera_tilt_deg):
+            from lap.sim.embodiments import turned
+
+            tilted = turned(tuple(quat), (1.0, 0.0, 0.0), camera_tilt_deg[0])
+            self._m.cam_quat[cid] = turned(tilted, (0.0, 1.0, 0.0), camera_tilt_deg[1])
+        else:
+            self._m.cam_quat[cid] = quat
+        self._m.geom_rgba[self._link_geoms] = self._link_rgba_nominal
+        if link_colour_seed is not None:
+            rng = np.random.default_rng(link_colour_seed)
+            rgba = self._link_rgba()
+            bodies = self._m.geom_bodyid[self._link_geoms]
+            shift = {int(b): rng.uniform(-LINK_JITTER, LINK_JITTER, 3) for b in np.unique(bodies)}
+            for k, body in enumerate(bodies):
+                rgba[k, :3] = np.clip(rgba[k, :3] + shift[int(body)], 0.0, 1.0)
+            self._m.geom_rgba[self._link_geoms] = rgba
 
     def kinematics(self) -> dict[str, Any]:
         """What an IK solver of this arm needs (lap.serve.ik.sim_arm): the scene's compiled MJCF, the arm's joints,

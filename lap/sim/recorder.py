@@ -12,8 +12,10 @@ Schema (standardized by the `sim` entry of lap/data/table.py), per frame t:
                                                        [x, y, z, axis-angle] in the base frame and the
                                                        gripper command (-1 open, +1 close)
 
-plus the instruction (LeRobot task), fps and robot_type = embodiment name in info.json, and the side
-file meta/lap.json (embodiment, task, alignment A, held_out, cameras, seeds). Episodes whose expert
+plus the instruction (LeRobot task), fps and robot_type = embodiment name in info.json, the side
+file meta/lap.json (embodiment, task, alignment A, held_out, cameras, seeds, the sim.variety section), and per
+episode in meta/episodes/ the lap/* columns of its training variety (gripper, wrist camera offset and tilt, link
+colours, fps, action convention; lap/data/readers/variety.py, nominal values when variety is off). Episodes whose expert
 fails the task's success check are discarded and counted. Legend: T frames, J arm joints.
 """
 
@@ -34,15 +36,17 @@ import numpy as np
 import robosuite
 
 from lap.data.readers.lerobot import FeatureSpec
+from lap.data.readers.variety import ACTION_CONVENTION
 from lap.data.writers.lerobot import LeRobotWriter
 from lap.language_action.geometry import matrix_to_quat
 from lap.sim.closed_loop import rollout
-from lap.sim.config import DemoNoiseConfig
-from lap.sim.embodiments import Embodiment
+from lap.sim.config import DemoNoiseConfig, VarietyConfig
+from lap.sim.embodiments import Embodiment, alignment_rule
 from lap.sim.env import Observation, SimEnv
 from lap.sim.noise import perturbation
 from lap.sim.policies import ScriptedPolicy
 from lap.sim.tasks import Task
+from lap.sim.variety import EpisodeVariety, draw_variety, episode_columns, nominal, with_gripper
 
 logger = logging.getLogger(__name__)
 
@@ -146,9 +150,17 @@ def _numpy_dtype(spec: FeatureSpec) -> str:
 
 
 def side_meta(
-    env: SimEnv, *, held_out: bool, seed: int, episode_seeds: list[int], noise: DemoNoiseConfig | None = None
+    env: SimEnv,
+    *,
+    held_out: bool,
+    seed: int,
+    episode_seeds: list[int],
+    noise: DemoNoiseConfig | None = None,
+    variety: VarietyConfig | None = None,
+    embodiment: Embodiment | None = None,
 ) -> dict[str, Any]:
-    e = env.embodiment
+    """The block's meta/lap.json; `embodiment`: the catalogue's (nominal) one when the env carries a drawn gripper."""
+    e = embodiment or env.embodiment
     return {
         "embodiment": e.name,
         "task": env.task.name,
@@ -163,8 +175,45 @@ def side_meta(
         "instructions": list(env.task.instructions),
         "action": ACTION_DOC,
         "demo_noise": (noise or DemoNoiseConfig()).model_dump(),
+        "variety": (variety or VarietyConfig()).model_dump(mode="json"),
+        "action_convention": ACTION_CONVENTION,
+        "fps": env.fps,
         "versions": {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__},
     }
+
+
+class _GripperEnvs:
+    """The block's one rendering env, rebuilt when an episode draws another gripper (only one env renders at a
+    time: SimEnv.close), with the episode's camera pose and link colours applied."""
+
+    def __init__(self, embodiment: Embodiment, task: Task, *, image_size: int, fps: int) -> None:
+        self.embodiment, self.task, self.image_size, self.fps = embodiment, task, image_size, fps
+        self.env: SimEnv | None = None
+
+    def get(self, draw: EpisodeVariety) -> SimEnv:
+        if self.env is None or self.env.embodiment.gripper.model != draw.gripper:
+            self.close()
+            carried = with_gripper(self.embodiment, draw.gripper)
+            self.env = SimEnv(carried, self.task, image_size=self.image_size, fps=self.fps, render=True)
+            if carried is not self.embodiment:
+                self._check_alignment()
+        self.env.apply_variety(draw.camera_offset_m, draw.camera_tilt_deg, draw.link_colour_seed)
+        return self.env
+
+    def _check_alignment(self) -> None:
+        """A drawn gripper must leave the grip site's frame as the catalogue's (the block has one alignment A)."""
+        rot = self.env.reset(0).ee_rot
+        if not np.array_equal(alignment_rule(rot), self.embodiment.alignment_matrix):
+            raise ValueError(
+                f"{self.embodiment.name} with {self.env.embodiment.gripper.model}: the grip site's frame gives "
+                f"alignment {alignment_rule(rot).tolist()}, not the embodiment's {list(self.embodiment.alignment)}; "
+                "leave this gripper out of sim.variety.grippers"
+            )
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
 
 
 def record_block(
@@ -179,8 +228,10 @@ def record_block(
     seed: int = 0,
     max_failure_rate: float = 0.2,
     noise: DemoNoiseConfig | None = None,
+    variety: VarietyConfig | None = None,
 ) -> BlockStats:
-    """Record `num_episodes` successful demonstrations into a new dataset at `root` (replaced if present).
+    """Record `num_episodes` successful demonstrations into a new dataset at `root` (replaced if present);
+    `variety` draws each episode's gripper, wrist camera pose and link colours (None or off: the nominal robot).
 
     Failed expert episodes are discarded; more than ceil(max_failure_rate * num_episodes / (1 - max_failure_rate))
     of them (a failure rate of max_failure_rate, rounded up to whole episodes) raise ValueError.
@@ -192,7 +243,7 @@ def record_block(
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     max_failures = math.ceil(num_episodes * max_failure_rate / (1.0 - max_failure_rate) - 1e-9)
-    env = SimEnv(embodiment, task, image_size=image_size, fps=fps, render=True)
+    envs = _GripperEnvs(embodiment, task, image_size=image_size, fps=fps)
     writer = LeRobotWriter(
         partial, fps=fps, robot_type=embodiment.name, features=features(image_size, embodiment.num_joints)
     )
@@ -206,20 +257,25 @@ def record_block(
                 )
             ep_seed = episode_seed(seed, embodiment.name, task.name, attempts)
             attempts += 1
+            draw = draw_variety(variety, embodiment, ep_seed)
+            env = envs.get(draw)
             frames, instruction, success = record_episode(env, ep_seed, noise=noise)
             if not success:
                 logger.info("%s/%s: expert failed seed %d, discarded", embodiment.name, task.name, ep_seed)
                 continue
-            writer.add_episode(frames, task=instruction)
+            writer.add_episode(frames, task=instruction, meta=episode_columns(draw, env.link_rgba_mean(), fps))
             seeds.append(ep_seed)
             steps += len(frames["action"])
         writer.finalize()
-        meta = side_meta(env, held_out=held_out, seed=seed, episode_seeds=seeds, noise=noise)
+        env = envs.get(nominal(embodiment))  # the catalogue's cameras
+        meta = side_meta(
+            env, held_out=held_out, seed=seed, episode_seeds=seeds, noise=noise, variety=variety, embodiment=embodiment
+        )
     except BaseException:
         writer.abort()
         raise
     finally:
-        env.close()
+        envs.close()
     (partial / SIDE_META).write_text(json.dumps(meta, indent=1) + "\n")
     shutil.rmtree(root, ignore_errors=True)
     partial.rename(root)

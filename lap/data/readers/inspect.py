@@ -1,8 +1,9 @@
 """`lap inspect`: what a dataset directory holds and what the model would be taught from it.
 
-Prints the schema, episode count, fps, a sample of instructions and the first language-actions of
-an episode, for an RLDS builder directory or a LeRobot dataset (or a directory of them). The entry is
-a built-in one or one of params.yaml's `data.entries`; `--suggest` proposes one (lap/data/readers/suggest.py).
+Prints the schema, episode count, fps, the per-episode training variety a simulator dataset records
+(lap/data/readers/variety.py), a sample of instructions and the first language-actions of an episode, for an
+RLDS builder directory or a LeRobot dataset (or a directory of them). The entry is a built-in one or one of
+params.yaml's `data.entries`; `--suggest` proposes one (lap/data/readers/suggest.py).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from lap.data.readers import rlds
 from lap.data.readers.lerobot import LeRobotDataset
 from lap.data.readers.sources import SIDE_META, SkipCounter, SkipPolicy, detect_format, iter_raw, lerobot_roots
 from lap.data.readers.standardize import instructions, standardize_counted
+from lap.data.readers.variety import episode_variety, variety_lines
 from lap.data.table import TABLE, get_entry
 from lap.language_action.config import LanguageActionConfig
 from lap.language_action.motion import window_motion, window_steps_for
@@ -57,6 +59,9 @@ def _lerobot_schema(path: Path) -> Iterator[str]:
         )
         for name, feature in ds.features.items():
             yield f"    {name:<48} {feature['dtype']:<8} {feature['shape']}"
+        rows = episode_variety(ds)
+        if rows is not None:
+            yield from variety_lines(rows)
 
 
 def _instruction_sample(path: Path, fmt: str, entry: DatasetEntry | None, split: str, count: int) -> list[str]:

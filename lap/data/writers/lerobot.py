@@ -190,8 +190,9 @@ class LeRobotWriter:
         if self._closed is not None:
             raise ValueError(f"{self.root}: the writer is {self._closed}; no more episodes can be written")
 
-    def add_episode(self, frames: Mapping[str, np.ndarray], task: str) -> int:
-        """Append one episode (feature -> array stacked over T frames); returns its episode index.
+    def add_episode(self, frames: Mapping[str, np.ndarray], task: str, *, meta: Mapping[str, Any] | None = None) -> int:
+        """Append one episode (feature -> array stacked over T frames); returns its episode index. `meta`: extra
+        columns of the episode's meta/episodes/ row (JSON-like values; names must not be LeRobot's own).
 
         Bad input raises ValueError and leaves the writer as it was. A failure while writing (disk,
         encoder) aborts the writer, since the files may then hold part of the episode.
@@ -199,8 +200,12 @@ class LeRobotWriter:
         self._check_open()
         index = len(self._episodes)
         num_frames = _validate_episode(self.root, index, frames, task, self.features)
+        meta = dict(meta or {})
+        reserved = [k for k in meta if k in _EPISODE_COLUMNS or k.split("/")[0] in ("data", "videos", "stats", "meta")]
+        if reserved:
+            raise ValueError(f"{self.root}: episode {index}: meta columns {reserved} are LeRobot's own")
         try:
-            self._write_episode(frames, task, index, num_frames)
+            self._write_episode(frames, task, index, num_frames, meta)
         except BaseException as exc:
             self.abort()
             self._closed = f"aborted after a failure writing episode {index} ({type(exc).__name__}: {exc})"
@@ -208,7 +213,9 @@ class LeRobotWriter:
         logger.debug("%s: episode %d, %d frames, task %r", self.root, index, num_frames, task)
         return index
 
-    def _write_episode(self, frames: Mapping[str, np.ndarray], task: str, index: int, num_frames: int) -> None:
+    def _write_episode(
+        self, frames: Mapping[str, np.ndarray], task: str, index: int, num_frames: int, meta: Mapping[str, Any]
+    ) -> None:
         task_index = self._tasks.get(task, len(self._tasks))
         table, columns = self._frame_table(frames, num_frames, index, task_index)
         chunk, file = self._data.append(table)
@@ -221,6 +228,7 @@ class LeRobotWriter:
         stats = {key: fmt.episode_stats(columns[key], self.features.get(key)) for key in columns}
         stats.update({key: fmt.episode_stats(frames[key], self.features[key]) for key in self._videos})
         row.update({f"stats/{k}/{name}": v.tolist() for k, s in stats.items() for name, v in s.items()})
+        row.update(meta)
         self._tasks.setdefault(task, task_index)
         self._episodes.append(row)
         self._stats.append(stats)
@@ -294,6 +302,10 @@ class LeRobotWriter:
             "video_path": fmt.VIDEO_PATH if self._videos else None,
             "features": features,
         }
+
+
+_EPISODE_COLUMNS = ("episode_index", "tasks", "length", "dataset_from_index", "dataset_to_index")
+"""LeRobot's own meta/episodes/ columns (besides the data/, videos/, stats/ and meta/ prefixed ones)."""
 
 
 def _check_feature_names(root: Path, features: Mapping[str, FeatureSpec]) -> None:
