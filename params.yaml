@@ -227,6 +227,7 @@ sim:
     camera_offset_m: 0.0        # max |offset| of the wrist camera per axis, m (uniform)
     camera_tilt_deg: 0.0        # max tilt of the wrist camera about its x and y axes, degrees (uniform)
     link_colours: false         # jitter the rgb of the arm's links
+    mount_height_m: 0.0         # max |change| of the robot's (arm and mount) height, m (uniform)
   image_size: 64                # the CPU presets train at 64x64
   fps: 10                       # control = recording rate (divides the 500 Hz physics)
   seed: 0

@@ -65,7 +65,8 @@ class DemoNoiseConfig(Section):
 
 class VarietyConfig(Section):
     """Per-episode training variety of the training arms' demonstrations (lap/sim/variety.py draws it from each
-    episode's seed, on a stream of its own): the gripper model, the wrist camera's pose and the arm's link colours.
+    episode's seed, on a stream of its own): the gripper model, the wrist camera's pose, the arm's link colours and
+    the mount's height.
     Every field at its "none" value (the default) records the catalogue's nominal robot, bit-identical to a
     recording without this section; held-out arms are always recorded nominal."""
 
@@ -79,10 +80,13 @@ class VarietyConfig(Section):
     """Largest tilt of the wrist camera about its own x and y axes, degrees, each drawn uniformly."""
     link_colours: bool = False
     """Jitter the rgb of the arm's link geoms per episode (one draw per link body, +-LINK_JITTER per channel)."""
+    mount_height_m: float = Field(0.0, ge=0, le=0.05)
+    """Largest change of the robot's mount height (arm and mount together), m, drawn uniformly in [-m, m]."""
 
     @property
     def enabled(self) -> bool:
-        return bool(self.grippers) or self.camera_offset_m > 0 or self.camera_tilt_deg > 0 or self.link_colours
+        moves = self.camera_offset_m > 0 or self.camera_tilt_deg > 0 or self.mount_height_m > 0
+        return bool(self.grippers) or moves or self.link_colours
 
 
 class SimConfig(Section):

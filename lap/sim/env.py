@@ -194,6 +194,8 @@ class SimEnv:
         self._wrist_nominal = (wrist, self._m.cam_pos[wrist].copy(), self._m.cam_quat[wrist].copy())
         self._link_geoms = self._arm_visual_geoms()
         self._link_rgba_nominal = self._m.geom_rgba[self._link_geoms].copy()
+        root = self._m.body(robot.robot_model.root_body).id  # a child of the world: the arm and its mount
+        self._root_nominal = (root, self._m.body_pos[root].copy())
         self._step = 0
         self._instruction = task.instruction
         self._nominal: dict[str, ObjectState] = {}
@@ -307,11 +309,16 @@ class SimEnv:
         camera_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
         camera_tilt_deg: tuple[float, float] = (0.0, 0.0),
         link_colour_seed: int | None = None,
+        mount_height_m: float = 0.0,
     ) -> None:
         """Move the wrist camera by an offset (its parent body frame, m) and turn it about its own x then y axis
-        (degrees) from its catalogue pose, and jitter the arm's link colours (one rgb draw per link body from
-        `link_colour_seed`, None: the model's own). The model keeps it until the next call; zeros and None
-        restore the catalogue's model exactly (lap/sim/variety.py draws the values)."""
+        (degrees) from its catalogue pose, jitter the arm's link colours (one rgb draw per link body from
+        `link_colour_seed`, None: the model's own), and raise the robot (arm and mount) by `mount_height_m` (m;
+        every recorded pose is in the base frame, so the table and objects move the other way in it). The model
+        keeps it until the next call; zeros and None restore the catalogue's model exactly (lap/sim/variety.py
+        draws the values). Call before `reset`: the base moves at the next forward pass."""
+        root, root_pos = self._root_nominal
+        self._m.body_pos[root] = root_pos + np.array([0.0, 0.0, mount_height_m]) if mount_height_m else root_pos
         cid, pos, quat = self._wrist_nominal
         self._m.cam_pos[cid] = pos + np.asarray(camera_offset_m, dtype=np.float64) if any(camera_offset_m) else pos
         if any(camera_tilt_deg):

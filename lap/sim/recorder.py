@@ -197,7 +197,7 @@ class _GripperEnvs:
             self.env = SimEnv(carried, self.task, image_size=self.image_size, fps=self.fps, render=True)
             if carried is not self.embodiment:
                 self._check_alignment()
-        self.env.apply_variety(draw.camera_offset_m, draw.camera_tilt_deg, draw.link_colour_seed)
+        self.env.apply_variety(draw.camera_offset_m, draw.camera_tilt_deg, draw.link_colour_seed, draw.mount_height_m)
         return self.env
 
     def _check_alignment(self) -> None:

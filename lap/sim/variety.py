@@ -1,5 +1,5 @@
 """Per-episode training variety (the `sim.variety` section): which gripper the arm carries, where the wrist camera
-sits and how it is tilted, and the colours of the arm's links, drawn from the episode seed.
+sits and how it is tilted, the colours of the arm's links and the height of its mount, drawn from the episode seed.
 
 The draws come from a stream of their own, np.random.default_rng((seed, VARIETY_STREAM)), so turning variety on
 or off changes no other draw of an episode (placement, joint noise, expert style, instruction, demo noise), and
@@ -31,6 +31,7 @@ class EpisodeVariety:
     camera_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # wrist camera position offset, parent body frame
     camera_tilt_deg: tuple[float, float] = (0.0, 0.0)  # turns about the wrist camera's own x, then y axis
     link_colour_seed: int | None = None  # seed of the link rgb jitter; None: the model's own colours
+    mount_height_m: float = 0.0  # change of the robot's (arm and mount) height, m
 
 
 def nominal(embodiment: Embodiment) -> EpisodeVariety:
@@ -47,11 +48,13 @@ def draw_variety(cfg: VarietyConfig | None, embodiment: Embodiment, seed: int) -
     offset = rng.uniform(-cfg.camera_offset_m, cfg.camera_offset_m, 3) if cfg.camera_offset_m > 0 else np.zeros(3)
     tilt = rng.uniform(-cfg.camera_tilt_deg, cfg.camera_tilt_deg, 2) if cfg.camera_tilt_deg > 0 else np.zeros(2)
     link_seed = int(rng.integers(2**31)) if cfg.link_colours else None
+    mount = float(rng.uniform(-cfg.mount_height_m, cfg.mount_height_m)) if cfg.mount_height_m > 0 else 0.0
     return EpisodeVariety(
         gripper=gripper,
         camera_offset_m=tuple(float(v) for v in offset),
         camera_tilt_deg=tuple(float(v) for v in tilt),
         link_colour_seed=link_seed,
+        mount_height_m=mount,
     )
 
 
@@ -72,6 +75,7 @@ def episode_columns(draw: EpisodeVariety, link_rgba_mean: np.ndarray, fps: int) 
         "wrist_camera_tilt_deg": list(draw.camera_tilt_deg),
         "link_colour_seed": draw.link_colour_seed,
         "link_rgba_mean": [float(v) for v in link_rgba_mean],
+        "mount_height_m": draw.mount_height_m,
         "fps": int(fps),
         "action_convention": ACTION_CONVENTION,
     }

@@ -1,6 +1,7 @@
-"""sim.variety in the simulator: episodes drawn with variety carry different grippers, wrist camera poses and link
-colours, and the dataset's meta/episodes/ says which (checked against the compiled model); the camera and colour
-draws change the images only; variety off records the nominal robot and its values; `lap inspect` shows it."""
+"""sim.variety in the simulator: episodes drawn with variety carry different grippers, wrist camera poses, link
+colours and mount heights, and the dataset's meta/episodes/ says which (checked against the compiled model); the
+camera and colour draws change the images only; variety off records the nominal robot and its values; `lap inspect`
+shows it."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ VARIETY = VarietyConfig(
     camera_offset_m=0.01,
     camera_tilt_deg=5.0,
     link_colours=True,
+    mount_height_m=0.03,
 )
 SIZE = 16
 
@@ -61,6 +63,8 @@ def test_variety_on_draws_per_episode_and_the_metadata_is_what_the_model_holds(r
         nominal = envs.get(draw_variety(None, panda, 0))
         cam = nominal._m.camera(panda.wrist_camera.name).id
         pos0, quat0 = nominal._m.cam_pos[cam].copy(), nominal._m.cam_quat[cam].copy()
+        nominal.reset(0)
+        base0 = nominal.base_pose()[0]
         for row, seed in zip(rows, seeds, strict=True):
             draw = draw_variety(VARIETY, panda, seed)
             assert draw.gripper == row["gripper"] and list(draw.camera_offset_m) == row["wrist_camera_offset_m"]
@@ -79,6 +83,9 @@ def test_variety_on_draws_per_episode_and_the_metadata_is_what_the_model_holds(r
             np.testing.assert_allclose(turn, Rx @ Ry, atol=1e-6)
             np.testing.assert_allclose(env.link_rgba_mean(), row["link_rgba_mean"], atol=1e-6)
             assert row["link_colour_seed"] is not None
+            env.reset(seed)  # the base moves at the next forward pass
+            np.testing.assert_allclose(env.base_pose()[0] - base0, [0.0, 0.0, row["mount_height_m"]], atol=1e-12)
+            assert 0 < abs(row["mount_height_m"]) <= 0.03
     finally:
         envs.close()
     side = json.loads((recorded / "on/meta/lap.json").read_text())
@@ -89,6 +96,7 @@ def test_variety_off_records_the_nominal_robot(recorded):
     (row,) = episode_variety(LeRobotDataset(recorded / "off"))
     assert row["gripper"] == "PandaGripper" and row["link_colour_seed"] is None
     assert row["wrist_camera_offset_m"] == [0.0] * 3 and row["wrist_camera_tilt_deg"] == [0.0] * 2
+    assert row["mount_height_m"] == 0.0
     side = json.loads((recorded / "off/meta/lap.json").read_text())
     assert side["variety"] == VarietyConfig().model_dump(mode="json") and side["fps"] == 10
 
@@ -123,6 +131,8 @@ def test_inspect_shows_the_variety(recorded):
     rows = episode_variety(LeRobotDataset(recorded / "on"))
     lo = min(r["wrist_camera_offset_m"][0] for r in rows)
     assert f"x [{lo:+.4f}," in result.output and "jittered x3" in result.output
+    mount = [r["mount_height_m"] for r in rows]
+    assert f"mount height change    [{min(mount):+.4f}, {max(mount):+.4f}] m" in result.output
     assert f"{ACTION_CONVENTION} x3" in result.output
 
 

@@ -1,5 +1,6 @@
 """The per-episode training variety a dataset records in its meta/episodes/ parquet (the simulator writes it:
-lap/sim/variety.py): gripper model, wrist camera offset and tilt, link colours, control rate and action convention.
+lap/sim/variety.py): gripper model, wrist camera offset and tilt, link colours, mount height, control rate and
+action convention.
 Read and checked here; `lap inspect` summarizes it.
 """
 
@@ -22,6 +23,7 @@ COLUMNS = {
     "wrist_camera_tilt_deg": "lap/wrist_camera_tilt_deg",
     "link_colour_seed": "lap/link_colour_seed",
     "link_rgba_mean": "lap/link_rgba_mean",
+    "mount_height_m": "lap/mount_height_m",
     "fps": "lap/fps",
     "action_convention": "lap/action_convention",
 }
@@ -37,6 +39,8 @@ def _check(field: str, value: Any) -> str | None:
         return None if isinstance(value, int) and value > 0 else "a positive integer"
     if field == "link_colour_seed":
         return None if value is None or (isinstance(value, int) and value >= 0) else "null or an integer >= 0"
+    if field == "mount_height_m":
+        return None if isinstance(value, float | int) and math.isfinite(value) else "a finite number"
     n = _VECTORS[field]
     ok = isinstance(value, list) and len(value) == n
     ok = ok and all(isinstance(v, float | int) and math.isfinite(v) for v in value)
@@ -82,5 +86,7 @@ def variety_lines(rows: list[dict[str, Any]]) -> Iterator[str]:
     colours = ["nominal" if r["link_colour_seed"] is None else "jittered" for r in rows]
     rgba = _ranges([r["link_rgba_mean"] for r in rows], "rgba", "(mean over the link geoms)")
     yield f"    {'link colours':<22} {_counts(colours)}; {rgba}"
+    mount = [r["mount_height_m"] for r in rows]
+    yield f"    {'mount height change':<22} [{min(mount):+.4f}, {max(mount):+.4f}] m"
     yield f"    {'fps':<22} {_counts([r['fps'] for r in rows])}"
     yield f"    {'action convention':<22} {_counts([r['action_convention'] for r in rows])}"
