@@ -79,7 +79,8 @@ class VarietyConfig(Section):
     camera_tilt_deg: float = Field(0.0, ge=0, le=20)
     """Largest tilt of the wrist camera about its own x and y axes, degrees, each drawn uniformly."""
     link_colours: bool = False
-    """Jitter the rgb of the arm's link geoms per episode (one draw per link body, +-LINK_JITTER per channel)."""
+    """Jitter the rgb of the arm's link geoms per episode (one draw per link body, +-0.25 per channel:
+    lap/sim/env.py LINK_JITTER)."""
     mount_height_m: float = Field(0.0, ge=0, le=0.05)
     """Largest change of the robot's mount height (arm and mount together), m, drawn uniformly in [-m, m]."""
 
@@ -115,8 +116,8 @@ class SimConfig(Section):
     """Demonstrator noise on the training arms' recordings (held-out arms are recorded clean: they are the
     evaluation and fine-tuning data)."""
     variety: VarietyConfig = VarietyConfig()
-    """Per-episode gripper, wrist camera and link colour variety of the training arms (off in the default;
-    docs/sim.md, "Training variety")."""
+    """Per-episode gripper, wrist camera, link colour and mount height variety of the training arms (off in the
+    default; docs/sim.md, "Training variety")."""
     executor: Literal["ray", "local"] = "ray"
     """ray: one Ray task per (embodiment, task) block (the cluster when RAY_ADDRESS is set); local: this process."""
     num_cpus: int | None = Field(None, ge=1)

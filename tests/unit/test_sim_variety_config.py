@@ -54,3 +54,13 @@ def test_a_gripper_no_held_out_robot_carries_is_allowed_once_that_robot_is_train
     sim = {"held_out_embodiments": ["xarm7"], "variety": {"grippers": {"panda": ["Robotiq85Gripper"]}}}
     assert config.validate_params({"sim": sim}).sim.variety.grippers["panda"] == ("Robotiq85Gripper",)
     assert set(GRIPPERS) >= {"PandaGripper", "RethinkGripper", "Robotiq85Gripper", "Robotiq140Gripper"}
+
+
+def test_the_stage_gives_the_variety_to_the_training_arms_blocks_only():
+    from pipelines.sim import list_jobs
+
+    sim = config.validate_params({"sim": {"variety": {"camera_tilt_deg": 3.0}}}).sim
+    jobs = list_jobs(sim)
+    assert {j.embodiment for j in jobs if j.variety} == set(sim.training_embodiments)
+    assert all(j.variety is None for j in jobs if j.held_out)
+    assert VarietyConfig(**next(j.variety for j in jobs if j.variety)) == sim.variety
