@@ -14,6 +14,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -427,32 +428,28 @@ def tracking_summary(outcomes: Sequence[TrialOutcome]) -> dict[str, Any] | None:
     tracked = [o.tracking for o in outcomes if o.tracking is not None and o.tracking.steps]
     if not tracked:
         return None
-    out = {
-        "trials": len(tracked),
-        "steps": sum(t.steps for t in tracked),
-        "position_rms_mm": _pooled_rms([(t.position_rms_mm, t.steps) for t in tracked]),
-        "position_max_mm": max(t.position_max_mm for t in tracked),
-        "rotation_rms_deg": _pooled_rms([(t.rotation_rms_deg, t.steps) for t in tracked]),
-        "rotation_max_deg": max(t.rotation_max_deg for t in tracked),
-    }
+    steps = attrgetter("steps")
+    out = {"trials": len(tracked), "steps": sum(t.steps for t in tracked)}
+    out |= _pool(tracked, "position", "mm", steps) | _pool(tracked, "rotation", "deg", steps)
     reached = [t for t in tracked if t.reached_steps is not None]
     if reached:
-        out |= {
-            "ik_position_max_mm": max(t.ik_position_max_mm for t in reached),
-            "reached_steps": sum(t.reached_steps for t in reached),
-            "reached_position_rms_mm": _pooled_rms([(t.reached_position_rms_mm, t.reached_steps) for t in reached]),
-            "reached_position_max_mm": max(t.reached_position_max_mm for t in reached),
-            "free_steps": sum(t.free_steps for t in reached),
-            "free_position_rms_mm": _pooled_rms([(t.free_position_rms_mm, t.free_steps) for t in reached]),
-            "free_position_max_mm": max(t.free_position_max_mm for t in reached),
-        }
+        out |= {"ik_position_max_mm": max(t.ik_position_max_mm for t in reached)}
+        for which in ("reached", "free"):
+            count = attrgetter(f"{which}_steps")
+            out |= {f"{which}_steps": sum(count(t) for t in reached)} | _pool(reached, f"{which}_position", "mm", count)
     paths = [t for t in tracked if t.joint_path_rms_mm is not None]
     if paths:
-        out |= {
-            "joint_path_rms_mm": _pooled_rms([(t.joint_path_rms_mm, t.steps) for t in paths]),
-            "joint_path_max_mm": max(t.joint_path_max_mm for t in paths),
-        }
+        out |= _pool(paths, "joint_path", "mm", steps)
     return out
+
+
+def _pool(tracked: list[Tracking], field: str, unit: str, count: Callable[[Tracking], int]) -> dict[str, float]:
+    """{field_rms_unit: the RMS pooled over the steps count(t) of each, field_max_unit: the largest max}."""
+    rms, top = attrgetter(f"{field}_rms_{unit}"), attrgetter(f"{field}_max_{unit}")
+    return {
+        f"{field}_rms_{unit}": _pooled_rms([(rms(t), count(t)) for t in tracked]),
+        f"{field}_max_{unit}": max(top(t) for t in tracked),
+    }
 
 
 def _pooled_rms(rms_and_counts: list[tuple[float, int]]) -> float:
