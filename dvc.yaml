@@ -8,6 +8,7 @@ stages:
       - lap/config.py
       - lap/data/__init__.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/errors.py
@@ -55,6 +56,7 @@ stages:
       - lap/config.py
       - lap/data/__init__.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/errors.py
@@ -112,6 +114,7 @@ stages:
       - lap/config.py
       - lap/data/__init__.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/errors.py
@@ -169,6 +172,7 @@ stages:
       - lap/config.py
       - lap/data/__init__.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/errors.py
@@ -212,6 +216,7 @@ stages:
       - lap/data/augment.py
       - lap/data/collate.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/loader.py
@@ -258,6 +263,7 @@ stages:
       - lap/data/augment.py
       - lap/data/collate.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/loader.py
@@ -306,6 +312,7 @@ stages:
       - lap/data/augment.py
       - lap/data/collate.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/loader.py
@@ -392,6 +399,7 @@ stages:
       - lap/data/__init__.py
       - lap/data/collate.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/errors.py
@@ -448,6 +456,7 @@ stages:
       - lap/data/__init__.py
       - lap/data/collate.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/errors.py

@@ -230,6 +230,9 @@ sim:
     mount_height_m: 0.0         # max |change| of the robot's (arm and mount) height, m (uniform)
   image_size: 64                # the CPU presets train at 64x64
   fps: 10                       # control = recording rate (divides the 500 Hz physics)
+  recording: {}                 # arm -> its own rate and native action convention (off: every arm at fps, in
+                                # ee_absolute_base), e.g. {ur5e: {fps: 20, action_convention: ee_delta_ee}};
+                                # docs/sim.md, "Rates and action conventions"
   seed: 0
   max_failure_rate: 0.2         # discarded expert failures allowed per block (counted in the manifest)
   executor: ray                 # one Ray task per (embodiment, task); the cluster when RAY_ADDRESS is set
@@ -286,6 +289,7 @@ evaluate:
       execution: osc            # osc | joint (joint-position control through lap.serve.ik: docs/sim.md)
     image_size: 64              # must equal sim.image_size (checked)
     fps: 10                     # must equal sim.fps (checked)
+    embodiment_fps: {}          # arm -> its own control rate (off: fps); must equal sim.recording's (checked)
     flow_steps: 10
     frame: base
     jpeg_quality: 95            # must equal shards.jpeg_quality (checked)

@@ -820,7 +820,9 @@ def sim_demo_cmd(embodiment: str, task: str, out: Path, seed: int, size: int, pa
 
     cfg = _sim_section(params_file)
     try:
-        path, success = demo_video(get_embodiment(embodiment), get_task(task), out, seed=seed, size=size, fps=cfg.fps)
+        path, success = demo_video(
+            get_embodiment(embodiment), get_task(task), out, seed=seed, size=size, fps=cfg.fps_of(embodiment)
+        )
     except ValueError as exc:
         click.echo(str(exc), err=True)
         sys.exit(2)
@@ -902,7 +904,7 @@ def sim_eval_cmd(
                 emb, task = get_embodiment(name), get_task(task_name)
                 policy = served or make_policy(policy_name)
                 label = "server" if served else policy_name
-                kwargs = {"image_size": cfg.image_size, "fps": cfg.fps, "video_dir": video_dir, "ik": ik}
+                kwargs = {"image_size": cfg.image_size, "fps": cfg.fps_of(name), "video_dir": video_dir, "ik": ik}
                 results.append(evaluate(policy, emb, task, loop, policy_name=label, **kwargs))
     except (ValueError, ConnectionError, ServeError) as exc:  # ServeError: a request to --server failed
         click.echo(str(exc), err=True)

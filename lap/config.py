@@ -818,6 +818,9 @@ class ClosedLoopEvalConfig(Section):
     """Rendered camera size; must equal sim.image_size (what the demonstrations were recorded at; EQUAL_KEYS)."""
     fps: int = Field(10, gt=0)
     """Control rate; must equal sim.fps (EQUAL_KEYS)."""
+    embodiment_fps: dict[str, int] = {}
+    """Embodiment -> its own control rate (Hz, dividing the 500 Hz physics), e.g. {ur5e: 20}; must equal the rate
+    sim.recording records it at (Params checks). An embodiment not listed runs at fps (the default: none listed)."""
     flow_steps: int = Field(10, gt=0)
     """Euler steps per predicted chunk."""
     frame: Literal["base", "end_effector"] = "base"
@@ -830,7 +833,17 @@ class ClosedLoopEvalConfig(Section):
     @model_validator(mode="after")
     def _known_names(self) -> ClosedLoopEvalConfig:
         check_arms_and_tasks(self, ("seen_embodiments", "unseen_embodiments"), what="seen and unseen")
+        evaluated = (*self.seen_embodiments, *self.unseen_embodiments)
+        for name, fps in self.embodiment_fps.items():
+            if name not in evaluated:
+                raise FieldError(f"embodiment_fps.{name}", f"{name!r} is not evaluated; expected one of {evaluated}")
+            if fps <= 0 or 500 % fps:
+                raise FieldError(f"embodiment_fps.{name}", f"must be a positive divisor of 500 (physics), got {fps}")
         return self
+
+    def fps_of(self, embodiment: str) -> int:
+        """The control rate `embodiment`'s trials run at: its embodiment_fps, else fps."""
+        return self.embodiment_fps.get(embodiment, self.fps)
 
 
 SeedRole = Literal["tuning", "test"]
@@ -1277,6 +1290,24 @@ class Params(Section):
             if mine is not _MISSING and theirs is not _MISSING and mine != theirs:
                 # field "": the message itself starts with the key path and names both keys
                 raise FieldError("", f"{key} ({mine!r}) must equal {other} ({theirs!r}): {why}")
+        return self
+
+    @model_validator(mode="after")
+    def _closed_loop_rates(self) -> Params:
+        """Every evaluated embodiment runs at the rate its demonstrations were recorded at (sim.recording)."""
+        sections = {"evaluate.closed_loop": self.evaluate.closed_loop, "retrain.evaluation.closed_loop": None}
+        sections["retrain.evaluation.closed_loop"] = _lookup_path(self, "retrain.evaluation.closed_loop")
+        for key, loop in sections.items():
+            if loop is _MISSING or loop is None:
+                continue
+            for name in (*loop.seen_embodiments, *loop.unseen_embodiments):
+                if loop.fps_of(name) != self.sim.fps_of(name):
+                    raise FieldError(
+                        "",
+                        f"{key}.embodiment_fps.{name} ({loop.fps_of(name)}) must equal the rate sim records it at "
+                        f"({self.sim.fps_of(name)}: sim.recording.{name}.fps, else sim.fps): trials run at the "
+                        "demonstrations' control rate",
+                    )
         return self
 
     @model_validator(mode="after")

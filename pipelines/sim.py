@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from lap.config import Params, SimConfig
+from lap.data.conventions import ACTION_CONVENTION
 from lap.files import atomic_write_json, timings_path
 from pipelines._stage import stage_main
 
@@ -49,6 +50,7 @@ class BlockJob:
     max_failure_rate: float
     noise: dict[str, float] | None = None  # sim.demo_noise's fields (training arms only)
     variety: dict[str, Any] | None = None  # sim.variety's fields (training arms only)
+    action_convention: str = ACTION_CONVENTION  # sim.recording's (lap/sim/conventions.py)
 
 
 def list_jobs(cfg: SimConfig) -> list[BlockJob]:
@@ -63,11 +65,12 @@ def list_jobs(cfg: SimConfig) -> list[BlockJob]:
             num_episodes=n,
             root=str(Path(cfg.out_dir) / f"{emb}__{task}"),
             image_size=cfg.image_size,
-            fps=cfg.fps,
+            fps=cfg.fps_of(emb),
             seed=cfg.seed,
             max_failure_rate=cfg.max_failure_rate,
             noise=None if held_out else cfg.demo_noise.model_dump(),
             variety=None if held_out else cfg.variety.model_dump(mode="json"),
+            action_convention=cfg.convention_of(emb),
         )
         for emb, held_out, n in roles
         for task in cfg.tasks
@@ -101,6 +104,7 @@ def record_job(job: BlockJob) -> dict[str, Any]:
         max_failure_rate=job.max_failure_rate,
         noise=DemoNoiseConfig(**job.noise) if job.noise else None,
         variety=VarietyConfig(**job.variety) if job.variety else None,
+        action_convention=job.action_convention,
     )
     return {**dataclasses.asdict(stats), "expert_success_rate": stats.expert_success_rate}
 

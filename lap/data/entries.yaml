@@ -241,3 +241,19 @@ sim:
   gripper_state: {key: observation.state.gripper, index: 0}
   instruction_keys: [task]
   joints_key: observation.state.joint_position
+  # The action column's convention per episode (meta/episodes/ lap/action_convention; sim.recording, docs/sim.md):
+  # each declares the columns the absolute base-frame target and the gripper are recovered from.
+  action_convention_key: lap/action_convention
+  action_conventions:
+    ee_absolute_base:
+      target_pose: {key: action, pos: [0, 3], rotation: axis_angle, rot: [3, 6]}
+      gripper: {key: action, index: 6, scale: -0.5, offset: 0.5}
+    ee_delta_base:
+      target_pose: {key: action, pos: [0, 3], rotation: axis_angle, rot: [3, 6], delta: base}
+      gripper: {key: action, index: 6, scale: -0.5, offset: 0.5}
+    ee_delta_ee:
+      target_pose: {key: action, pos: [0, 3], rotation: axis_angle, rot: [3, 6], delta: ee}
+      gripper: {key: action, index: 6, scale: -0.5, offset: 0.5}
+    ee_absolute_base_grip01:
+      target_pose: {key: action, pos: [0, 3], rotation: axis_angle, rot: [3, 6]}
+      gripper: {key: action, index: 6, scale: -1, offset: 1}      # 0 opens, 1 closes

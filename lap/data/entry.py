@@ -116,6 +116,10 @@ class PoseSpec(Spec):
     """Unit of the stored position."""
     angle_unit: Literal["rad", "deg"] = "rad"
     """Unit of stored Euler angles or rotation vectors."""
+    delta: Literal["base", "ee"] | None = None
+    """Commanded poses only: the stored pose (dp, dR) is relative to the measured pose (p_t, R_t) of its step, in the
+    base frame (p = p_t + dp, R = dR R_t) or in the end-effector frame (p = p_t + R_t dp, R = R_t dR), both before
+    base_axes. None: absolute."""
 
     @model_validator(mode="before")
     @classmethod
@@ -245,6 +249,15 @@ class KinematicsSpec(Spec):
         return self
 
 
+class ActionFormat(Spec):
+    """One native action convention of a dataset that records several (DatasetEntry.action_conventions)."""
+
+    target_pose: PoseSpec | None = None
+    """The commanded pose in this convention (DatasetEntry.target_pose)."""
+    gripper: GripperSpec
+    """The gripper in this convention (DatasetEntry.gripper)."""
+
+
 class DatasetEntry(Spec):
     """How one dataset stores what the canonical Episode needs (built-in sources and caveats: docs/data.md)."""
 
@@ -300,6 +313,13 @@ class DatasetEntry(Spec):
     arm: str | None = None
     """The arm this entry reads in a multi-arm dataset: the prefix of its columns' feature names (left, right).
     A LeRobot feature whose names belong to two arms is refused unless this is set."""
+    action_convention_key: str | None = None
+    """Per-episode metadata naming the convention an episode's actions are recorded in (a LeRobot meta/episodes/
+    column: the simulator's lap/action_convention); that convention's action_conventions entry replaces target_pose
+    and gripper for the episode. A missing or undeclared name is an error; an episode with no per-episode lap/*
+    columns at all (recorded before they existed) reads target_pose and gripper. None: target_pose and gripper."""
+    action_conventions: dict[str, ActionFormat] = {}
+    """Convention name -> its action format, for action_convention_key."""
 
     @field_validator("base_axes", "alignment", mode="before")
     @classmethod
@@ -315,6 +335,10 @@ class DatasetEntry(Spec):
     def _consistent(self) -> DatasetEntry:
         if (self.pose is None) == (self.kinematics is None):
             raise ValueError(f"{self.name}: give exactly one of pose (a stored end-effector pose) and kinematics")
+        if self.pose is not None and self.pose.delta is not None:
+            raise ValueError(f"{self.name}: pose.delta: the measured pose is absolute (delta is for target_pose)")
+        if (self.action_convention_key is None) != (not self.action_conventions):
+            raise ValueError(f"{self.name}: give action_convention_key and action_conventions together")
         if self.drop_first_steps and self.keep_ranges_keys:
             raise ValueError(f"{self.name}: drop_first_steps and keep_ranges_keys cannot be combined")
         if self.success_match is not None and self.success_key is None:

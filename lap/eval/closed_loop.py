@@ -206,7 +206,7 @@ def run_block(block: TrialBlock, policy: EvalPolicy | None = None, lang: Languag
         update={"seed": block.first_seed, "num_trials": block.num_trials, "num_videos": block.num_videos}
     )
     embodiment, task = EMBODIMENTS[block.embodiment], TASKS[block.task]
-    size, fps = block.cfg.image_size, block.cfg.fps
+    size, fps = block.cfg.image_size, block.cfg.fps_of(block.embodiment)
     env = None
     if block.source is not None:
         env = _ENVS.get(embodiment, task, image_size=size, fps=fps, render=trials.render, execution=trials.execution)

@@ -7,6 +7,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from lap.data.conventions import ACTION_CONVENTION, ACTION_CONVENTIONS
 from lap.sections import FieldError, Section
 from lap.sim.embodiments import EMBODIMENTS, GRIPPERS, HELD_OUT_ARMS, TRAINING_ARMS
 from lap.sim.tasks import TASKS
@@ -90,6 +91,26 @@ class VarietyConfig(Section):
         return bool(self.grippers) or moves or self.link_colours
 
 
+class RecordingConfig(Section):
+    """One embodiment's own control rate and native action convention (docs/sim.md, "Rates and action
+    conventions"): the heterogeneity of a real mixture, which the `sim` table entry standardizes away."""
+
+    fps: int | None = Field(None, gt=0)
+    """Its control and recording rate (Hz); must divide the 500 Hz physics. None: sim.fps."""
+    action_convention: str = ACTION_CONVENTION
+    """How its `action` column is written: one of lap/data/readers/variety.py ACTION_CONVENTIONS (delta or absolute
+    targets, base or grip-site frame, gripper -1/+1 or 0/1)."""
+
+    @model_validator(mode="after")
+    def _known(self) -> RecordingConfig:
+        if self.fps is not None and 500 % self.fps:
+            raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
+        if self.action_convention not in ACTION_CONVENTIONS:
+            known = ", ".join(ACTION_CONVENTIONS)
+            raise FieldError("action_convention", f"unknown convention {self.action_convention!r}; known: {known}")
+        return self
+
+
 class SimConfig(Section):
     out_dir: str = "data/sim"
     """One LeRobot v3.0 dataset per (embodiment, task), <out_dir>/<embodiment>__<task>/, and manifest.json."""
@@ -118,6 +139,9 @@ class SimConfig(Section):
     variety: VarietyConfig = VarietyConfig()
     """Per-episode gripper, wrist camera, link colour and mount height variety of the training arms (off in the
     default; docs/sim.md, "Training variety")."""
+    recording: dict[str, RecordingConfig] = {}
+    """Embodiment -> its own recording rate and native action convention, e.g. {ur5e: {fps: 20, action_convention:
+    ee_delta_ee}}; an embodiment not listed records at sim.fps in ee_absolute_base (the default: none listed)."""
     executor: Literal["ray", "local"] = "ray"
     """ray: one Ray task per (embodiment, task) block (the cluster when RAY_ADDRESS is set); local: this process."""
     num_cpus: int | None = Field(None, ge=1)
@@ -135,7 +159,21 @@ class SimConfig(Section):
         if 500 % self.fps:
             raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
         check_variety_grippers(self.variety, self.training_embodiments, self.held_out_embodiments)
+        arms = (*self.training_embodiments, *self.held_out_embodiments)
+        for arm in self.recording:
+            if arm not in arms:
+                raise FieldError(f"recording.{arm}", f"{arm!r} is not recorded; expected one of {', '.join(arms)}")
         return self
+
+    def fps_of(self, embodiment: str) -> int:
+        """The rate `embodiment` is recorded at: its sim.recording fps, else sim.fps."""
+        own = self.recording.get(embodiment)
+        return own.fps if own is not None and own.fps is not None else self.fps
+
+    def convention_of(self, embodiment: str) -> str:
+        """The native action convention `embodiment` is recorded in."""
+        own = self.recording.get(embodiment)
+        return own.action_convention if own is not None else ACTION_CONVENTION
 
 
 def check_variety_grippers(variety: VarietyConfig, training: tuple[str, ...], held_out: tuple[str, ...]) -> None:

@@ -10,7 +10,9 @@ Schema (standardized by the `sim` entry of lap/data/table.py), per frame t:
     observation.state.joint_position  float32 [J]      arm joints, rad
     action                            float32 [7]      the command sent at t: absolute OSC target
                                                        [x, y, z, axis-angle] in the base frame and the
-                                                       gripper command (-1 open, +1 close)
+                                                       gripper command (-1 open, +1 close); or that command
+                                                       in the arm's sim.recording action convention
+                                                       (lap/sim/conventions.py)
 
 plus the instruction (LeRobot task), fps and robot_type = embodiment name in info.json, the side
 file meta/lap.json (embodiment, task, alignment A, held_out, cameras, seeds, the sim.variety section), and per
@@ -36,11 +38,12 @@ import numpy as np
 import robosuite
 
 from lap.data.readers.lerobot import FeatureSpec
-from lap.data.readers.variety import ACTION_CONVENTION
+from lap.data.readers.variety import ACTION_CONVENTION, ACTION_CONVENTIONS
 from lap.data.writers.lerobot import LeRobotWriter
 from lap.language_action.geometry import matrix_to_quat
 from lap.sim.closed_loop import rollout
 from lap.sim.config import DemoNoiseConfig, VarietyConfig
+from lap.sim.conventions import check_convention, native_action
 from lap.sim.embodiments import Embodiment, alignment_rule
 from lap.sim.env import Observation, SimEnv
 from lap.sim.noise import perturbation
@@ -102,13 +105,20 @@ def episode_seed(seed: int, embodiment: str, task: str, attempt: int) -> int:
 
 
 def record_episode(
-    env: SimEnv, seed: int, *, time_limit_s: float | None = None, noise: DemoNoiseConfig | None = None
+    env: SimEnv,
+    seed: int,
+    *,
+    time_limit_s: float | None = None,
+    noise: DemoNoiseConfig | None = None,
+    action_convention: str = ACTION_CONVENTION,
 ) -> tuple[dict[str, np.ndarray], str, bool]:
     """One scripted episode from `seed`: (frames for LeRobotWriter.add_episode, instruction, success).
 
     The expert runs through the closed-loop env (16-step chunks, 8 executed per query) until its plan is
-    done; success is the task's check at the end. Every step is recorded with the command it sent.
+    done; success is the task's check at the end. Every step is recorded with the command it sent, written in
+    `action_convention` (lap/sim/conventions.py; the default stores the command as sent).
     """
+    check_convention(action_convention)
     if not env.render:
         raise ValueError("record_episode: the env must render (SimEnv(..., render=True)): episodes carry images")
     instructions = env.task.instructions
@@ -123,7 +133,7 @@ def record_episode(
         columns["observation.state.ee_quat"].append(matrix_to_quat(obs.ee_rot))
         columns["observation.state.gripper"].append([obs.gripper])
         columns["observation.state.joint_position"].append(obs.joints)
-        columns["action"].append(command)
+        columns["action"].append(native_action(action_convention, command, obs.ee_pos, obs.ee_rot))
 
     expert = ScriptedPolicy(horizon=EXPERT_HORIZON)
     limit = time_limit_s if time_limit_s is not None else env.task.time_limit_s
@@ -158,6 +168,7 @@ def side_meta(
     noise: DemoNoiseConfig | None = None,
     variety: VarietyConfig | None = None,
     embodiment: Embodiment | None = None,
+    action_convention: str = ACTION_CONVENTION,
 ) -> dict[str, Any]:
     """The block's meta/lap.json; `embodiment`: the catalogue's (nominal) one when the env carries a drawn gripper."""
     e = embodiment or env.embodiment
@@ -173,10 +184,10 @@ def side_meta(
         "arm": e.arm,
         "gripper": e.gripper.model,
         "instructions": list(env.task.instructions),
-        "action": ACTION_DOC,
+        "action": ACTION_DOC if action_convention == ACTION_CONVENTION else ACTION_CONVENTIONS[action_convention],
         "demo_noise": (noise or DemoNoiseConfig()).model_dump(),
         "variety": (variety or VarietyConfig()).model_dump(mode="json"),
-        "action_convention": ACTION_CONVENTION,
+        "action_convention": action_convention,
         "fps": env.fps,
         "versions": {"robosuite": robosuite.__version__, "mujoco": mujoco.__version__},
     }
@@ -229,15 +240,18 @@ def record_block(
     max_failure_rate: float = 0.2,
     noise: DemoNoiseConfig | None = None,
     variety: VarietyConfig | None = None,
+    action_convention: str = ACTION_CONVENTION,
 ) -> BlockStats:
     """Record `num_episodes` successful demonstrations into a new dataset at `root` (replaced if present);
-    `variety` draws each episode's gripper, wrist camera pose and link colours (None or off: the nominal robot).
+    `variety` draws each episode's gripper, wrist camera pose and link colours (None or off: the nominal robot);
+    the `action` column is written in `action_convention` (sim.recording; lap/sim/conventions.py).
 
     Failed expert episodes are discarded; more than ceil(max_failure_rate * num_episodes / (1 - max_failure_rate))
     of them (a failure rate of max_failure_rate, rounded up to whole episodes) raise ValueError.
     """
     if num_episodes < 1:
         raise ValueError(f"{embodiment.name}/{task.name}: num_episodes must be >= 1, got {num_episodes}")
+    check_convention(action_convention)
     start, start_cpu = time.perf_counter(), time.process_time()
     root = Path(root)
     partial = root.with_name(root.name + ".partial")
@@ -259,17 +273,28 @@ def record_block(
             attempts += 1
             draw = draw_variety(variety, embodiment, ep_seed)
             env = envs.get(draw)
-            frames, instruction, success = record_episode(env, ep_seed, noise=noise)
+            frames, instruction, success = record_episode(
+                env, ep_seed, noise=noise, action_convention=action_convention
+            )
             if not success:
                 logger.info("%s/%s: expert failed seed %d, discarded", embodiment.name, task.name, ep_seed)
                 continue
-            writer.add_episode(frames, task=instruction, meta=episode_columns(draw, env.link_rgba_mean(), fps))
+            writer.add_episode(
+                frames, task=instruction, meta=episode_columns(draw, env.link_rgba_mean(), fps, action_convention)
+            )
             seeds.append(ep_seed)
             steps += len(frames["action"])
         writer.finalize()
         env = envs.get(nominal(embodiment))  # the catalogue's cameras
         meta = side_meta(
-            env, held_out=held_out, seed=seed, episode_seeds=seeds, noise=noise, variety=variety, embodiment=embodiment
+            env,
+            held_out=held_out,
+            seed=seed,
+            episode_seeds=seeds,
+            noise=noise,
+            variety=variety,
+            embodiment=embodiment,
+            action_convention=action_convention,
         )
     except BaseException:
         writer.abort()

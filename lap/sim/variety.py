@@ -67,7 +67,9 @@ def with_gripper(embodiment: Embodiment, model: str) -> Embodiment:
     return dataclasses.replace(embodiment, gripper=GRIPPERS[model])
 
 
-def episode_columns(draw: EpisodeVariety, link_rgba_mean: np.ndarray, fps: int) -> dict[str, Any]:
+def episode_columns(
+    draw: EpisodeVariety, link_rgba_mean: np.ndarray, fps: int, action_convention: str = ACTION_CONVENTION
+) -> dict[str, Any]:
     """The meta/episodes/ columns of one episode (lap/data/readers/variety.py COLUMNS)."""
     values = {
         "gripper": draw.gripper,
@@ -77,6 +79,6 @@ def episode_columns(draw: EpisodeVariety, link_rgba_mean: np.ndarray, fps: int) 
         "link_rgba_mean": [float(v) for v in link_rgba_mean],
         "mount_height_m": draw.mount_height_m,
         "fps": int(fps),
-        "action_convention": ACTION_CONVENTION,
+        "action_convention": action_convention,
     }
     return {COLUMNS[key]: value for key, value in values.items()}

@@ -29,6 +29,8 @@ logger = logging.getLogger(__name__)
 
 SIDE_META = "meta/lap.json"
 EXCLUDED = "excluded"
+EPISODE_META = "episode_meta"
+"""RawEpisode.metadata key of a LeRobot episode's lap/* meta/episodes/ columns (column -> value)."""
 """Skip reason of episodes an entry leaves out on purpose (keep_episodes): counted, but not toward the skip limit."""
 
 
@@ -193,6 +195,9 @@ def lerobot_raw(dataset: LeRobotDataset, index: int, *, videos: bool = True, nam
     metadata["episode_key"] = lerobot_episode_key(name or dataset.root.name, index)
     metadata["robot_type"] = dataset.robot_type
     metadata["feature_names"] = feature_names(dataset.features)
+    lap_columns = {k: v for k, v in dataset.episode_meta(index).items() if k.startswith(f"{PROJECT_NAME}/")}
+    if lap_columns:  # the simulator's per-episode lap/* columns (lap/data/readers/variety.py), for the entry
+        metadata[EPISODE_META] = lap_columns
     side = _side_meta(dataset.root)
     if side is not None:
         metadata[PROJECT_NAME] = side

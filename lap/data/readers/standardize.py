@@ -25,7 +25,15 @@ import numpy as np
 from lap import PROJECT_NAME
 from lap.data.readers.kinematics import chain_for, model_positions
 from lap.data.readers.raw import RawEpisode
-from lap.data.readers.sources import EXCLUDED, SkipCounter, SkipPolicy, disjoint_ranges, iter_raw, slice_raw
+from lap.data.readers.sources import (
+    EPISODE_META,
+    EXCLUDED,
+    SkipCounter,
+    SkipPolicy,
+    disjoint_ranges,
+    iter_raw,
+    slice_raw,
+)
 from lap.data.table import FROM_META, DatasetEntry, GripperSpec, PoseSpec, get_entry
 from lap.language_action import reference_convention
 from lap.language_action.geometry import (
@@ -175,6 +183,12 @@ def read_pose(entry: DatasetEntry, raw: RawEpisode, spec: PoseSpec | None = None
         p, R = _kinematic_pose(entry, raw)
     else:
         p, R = _stored_pose(entry, raw, spec or entry.pose)
+    if spec is not None and spec.delta is not None:  # relative to the measured pose, in the dataset's own axes
+        p_t, R_t = _kinematic_pose(entry, raw) if entry.kinematics is not None else _stored_pose(entry, raw, entry.pose)
+        if spec.delta == "base":
+            p, R = p_t + p, R @ R_t
+        else:
+            p, R = p_t + np.einsum("tij,tj->ti", R_t, p), R_t @ R
     if entry.base_axes is not None:
         C = np.asarray(entry.base_axes)
         p, R = p @ C.T, C @ R @ C.T
@@ -194,6 +208,25 @@ def rel2abs(rel_T: np.ndarray) -> np.ndarray:
     last = np.maximum.accumulate(np.where(given, np.arange(len(rel_T)), -1))
     start = 1.0 - target[np.argmax(given)]
     return np.where(last >= 0, target[np.maximum(last, 0)], start)
+
+
+def with_convention(entry: DatasetEntry, raw: RawEpisode) -> DatasetEntry:
+    """`entry` with the target_pose and gripper of the action convention the episode records (its
+    action_convention_key), or `entry` itself when it has no such key or the episode no per-episode lap/* columns at
+    all (a dataset recorded before they existed, or not by the simulator: its actions are the entry's own)."""
+    key = entry.action_convention_key
+    columns = raw.metadata.get(EPISODE_META)
+    if key is None or columns is None:
+        return entry
+    where = f"{_where(entry, raw)} (meta/episodes/): field {key!r}"
+    if key not in columns:
+        raise EpisodeError(f"{where}: missing; the table entry reads the episode's action convention from it")
+    name = columns[key]
+    if name not in entry.action_conventions:
+        declared = ", ".join(entry.action_conventions)
+        raise EpisodeError(f"{where}: convention {name!r} is not declared by the table entry; declared: {declared}")
+    action = entry.action_conventions[name]
+    return entry.model_copy(update={"target_pose": action.target_pose, "gripper": action.gripper})
 
 
 def read_gripper(entry: DatasetEntry, raw: RawEpisode, spec: GripperSpec) -> np.ndarray:
@@ -341,6 +374,7 @@ def standardize_episode(entry: DatasetEntry | str, raw: RawEpisode, *, with_imag
     `iter_episodes` counts those as skips instead.
     """
     entry = get_entry(entry) if isinstance(entry, str) else entry
+    entry = with_convention(entry, raw)
     check_arm(entry, raw)
     if entry.drop_first_steps:
         raw = slice_raw(raw, min(entry.drop_first_steps, len(raw)), len(raw))

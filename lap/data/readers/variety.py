@@ -11,12 +11,13 @@ from collections import Counter
 from collections.abc import Iterator
 from typing import Any
 
+from lap.data.conventions import ACTION_CONVENTION, ACTION_CONVENTIONS
 from lap.data.errors import DatasetError
 from lap.data.readers.lerobot import LeRobotDataset
 from lap.data.readers.lerobot_format import EPISODES_DIR
 
-ACTION_CONVENTION = "ee_absolute_base"
-"""The recorder's action: absolute grip-site target [x, y, z, axis-angle] in the robot base frame, gripper command."""
+__all__ = ["ACTION_CONVENTION", "ACTION_CONVENTIONS", "COLUMNS", "episode_variety", "variety_lines"]
+
 COLUMNS = {
     "gripper": "lap/gripper",
     "wrist_camera_offset_m": "lap/wrist_camera_offset_m",
