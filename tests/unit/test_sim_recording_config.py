@@ -4,6 +4,8 @@ closed loop at another rate than the arm was recorded at, naming the key path.""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -66,3 +68,21 @@ def test_native_actions_keep_the_command_in_the_default_and_re_express_it_otherw
     assert native_action("ee_absolute_base_grip01", command, p_t, R_t)[6] == 1.0  # closed: 1
     with pytest.raises(ValueError, match=f"known: {', '.join(ACTION_CONVENTIONS)}"):
         native_action("nope", command, p_t, R_t)
+
+
+def test_a_closed_loop_block_runs_at_its_embodiments_own_rate(monkeypatch):
+    import lap.sim.closed_loop as sim_loop
+    from lap.eval import closed_loop
+
+    rates = {}
+
+    def evaluate(policy, embodiment, task, trials, *, fps, **_):
+        rates[embodiment.name] = fps
+        return SimpleNamespace(outcomes=())
+
+    monkeypatch.setattr(closed_loop, "_sim_policy", lambda *_: None)
+    monkeypatch.setattr(sim_loop, "evaluate", evaluate)
+    cfg = _params({"ur5e": {"fps": 25}}, {"ur5e": 25}).evaluate.closed_loop
+    for block in closed_loop.plan_blocks("expert", None, cfg, num_trials=1):
+        closed_loop.run_block(block, policy=object())
+    assert rates == {"panda": 10, "sawyer": 10, "iiwa": 10, "ur5e": 25, "kinova3": 10}
