@@ -36,7 +36,7 @@ run: install
 	status=$$?; echo "pipeline: $$(( ($$(date +%s) - start) / 60 )) min $$(( ($$(date +%s) - start) % 60 )) s (each stage's time: the report, Where the time went)"; \
 	exit $$status
 	@$(if $(PROFILE),rm -rf results/$(PROFILE) && mkdir -p results/$(PROFILE) && git rev-parse HEAD > results/$(PROFILE)/commit && \
-	    for f in dvc.lock params.yaml outputs/evaluate/metrics.json outputs/pretrain/metrics outputs/finetune/metrics \
+	    for f in dvc.lock params.yaml outputs/evaluate/metrics.json outputs/pretrain/metrics outputs/finetune/metrics outputs/vlm_pretrain/metrics \
 	        outputs/report/report.md outputs/report/figures outputs/report/manifest.json; do \
 	        if [ -e $$f ]; then cp -r --parents $$f results/$(PROFILE)/; fi; done && \
 	    echo "metric files: $(CURDIR)/results/$(PROFILE)/ (the profile's dvc.lock, params.yaml, metrics and report; commit them)")

@@ -241,6 +241,7 @@ stages:
       - pipelines/_stage.py
       - pipelines/pretrain.py
       - outputs/shards
+      - ${vlm_pretrain.pretrain_dep}   # the vlm profile: its VLM checkpoint (default: lap/model, listed above)
     params:
       - pretrain
       - model
@@ -288,6 +289,7 @@ stages:
       - pipelines/_stage.py
       - pipelines/pretrain.py
       - outputs/shards
+      - ${vlm_pretrain.pretrain_dep}   # the vlm profile: its VLM checkpoint (default: lap/model, listed above)
     params:
       - pretrain
       - model
@@ -298,6 +300,46 @@ stages:
           cache: false
     metrics:
       - outputs/pretrain/metrics/${item.run}-${model.preset}.json:
+          cache: false
+  vlm_pretrain:                 # the VLM pre-trained on the simulator's questions (vlm_pretrain.runs: seed<N>; none by default)
+    matrix:
+      run: ${vlm_pretrain.runs}
+    cmd: python -m pipelines.vlm_pretrain --params params.yaml --run ${item.run}
+    deps:
+      - lap/__init__.py
+      - lap/config.py
+      - lap/data/__init__.py
+      - lap/data/config.py
+      - lap/data/entries.yaml
+      - lap/data/entry.py
+      - lap/data/table.py
+      - lap/files.py
+      - lap/language_action
+      - lap/logs.py
+      - lap/methods
+      - lap/model
+      - lap/sections.py
+      - lap/sim/__init__.py
+      - lap/sim/config.py
+      - lap/sim/embodiments.py
+      - lap/sim/tasks.py
+      - lap/sim/vl_corpus.py
+      - lap/tracking.py
+      - lap/train/__init__.py
+      - lap/train/job.py
+      - lap/train/vlm_pretrain.py
+      - lap/types.py
+      - pipelines/__init__.py
+      - pipelines/_stage.py
+      - pipelines/vlm_pretrain.py
+      - outputs/shards            # its tokenizer (tokenizers/text), the methods' own
+    params:
+      - vlm_pretrain
+      - model
+    outs:
+      - ${vlm_pretrain.out_dir}/${item.run}
+    metrics:
+      - ${vlm_pretrain.out_dir}/metrics/${item.run}.json:
           cache: false
   pretrain_scaling:
     matrix:
@@ -337,6 +379,7 @@ stages:
       - pipelines/_stage.py
       - pipelines/pretrain.py
       - outputs/shards
+      - ${vlm_pretrain.pretrain_dep}   # the vlm profile: its VLM checkpoint (default: lap/model, listed above)
     params:
       - pretrain
       - model

@@ -386,6 +386,24 @@ pretrain:
 pretrain_seeds:                 # more training seeds, <method>-seed<N> (the pretrain_seeds stage; the seeds profile), a
   runs: []                      # section of its own: adding one retrains nothing else (docs/evaluation.md, "Training seeds")
 
+vlm_pretrain:                   # the tiny VLM pre-trained on the simulator's vision-language corpus (docs/training.md,
+  runs: []                      # "VLM pre-training"); off by default: seed<N> runs, the vlm profile sets [seed0]
+  out_dir: outputs/vlm_pretrain
+  pretrain_dep: lap/model       # the pretrain stages depend on it (DVC order); the vlm profile: the run's folder
+  shards_dir: outputs/shards    # its tokenizer is the methods': the embedding must match
+  num_train_scenes: 1500        # 8 questions each
+  num_held_out_scenes: 200      # never a training layout
+  max_objects: 4
+  num_steps: 1200
+  batch_size: 32
+  lr: 3.0e-3
+  warmup_steps: 50
+  weight_decay: 1.0e-4
+  eval_batch_size: 100
+  max_answer_tokens: 24
+  num_threads: 2
+  log_every: 50
+
 finetune:
   executor: ray
   shards_dir: outputs/shards    # its eval/<embodiment> split is the fine-tuning data
@@ -522,6 +540,15 @@ profiles:
       pretrain_seeds.runs: [lap-seed1, lap-seed2, pi05_fast-seed1, pi05_fast-seed2]
       evaluate.seed_runs: [lap-seed1, lap-seed2, pi05_fast-seed1, pi05_fast-seed2]
       evaluate.closed_loop.seen_trials: null     # 20 per training arm, as results/seeds/ was run (the default: 10)
+  vlm:
+    description: >-
+      the default with a pre-trained VLM: the vlm_pretrain stage trains the tiny VLM on the simulator's
+      vision-language corpus (seed0), and every method's pre-training starts from its checkpoint
+      (docs/training.md, "VLM pre-training"); `make run PROFILE=vlm`
+    set:
+      vlm_pretrain.runs: [seed0]
+      vlm_pretrain.pretrain_dep: outputs/vlm_pretrain/seed0   # DVC runs vlm_pretrain before the pretrain stages
+      pretrain.vlm_weights: outputs/vlm_pretrain/seed0/vlm
   scaling-cpu:
     description: >-
       the CPU model-size family (scale-s, scale-m, scale-l: token and flow validation loss against size) on the

@@ -979,6 +979,13 @@ def train_finetune_cmd(args: tuple[str, ...]) -> None:
     _run_stage("pipelines.finetune", args)
 
 
+@train_group.command("vlm", context_settings=_PASS_THROUGH, add_help_option=False)
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+def train_vlm_cmd(args: tuple[str, ...]) -> None:
+    """Pre-train the VLM alone on the simulator's questions (python -m pipelines.vlm_pretrain; docs/training.md)."""
+    _run_stage("pipelines.vlm_pretrain", args)
+
+
 @train_group.command("sweep", context_settings=_PASS_THROUGH, add_help_option=False)
 @click.argument("args", nargs=-1, type=click.UNPROCESSED)
 def train_sweep_cmd(args: tuple[str, ...]) -> None:

@@ -1241,6 +1241,58 @@ def _lookup_path(node: Any, path: str) -> Any:
     return node
 
 
+# -- vlm_pretrain: the tiny VLM pre-trained on the simulator's vision-language corpus (docs/training.md) -----
+
+
+class VlmPretrainConfig(Section):
+    """The vlm_pretrain stage (a DVC matrix over `runs`, none by default): the VLM alone, trained with
+    cross-entropy on the answers of lap.sim.vl_corpus, its checkpoint loadable through pretrain.vlm_weights."""
+
+    runs: tuple[str, ...] = ()
+    """`seed<N>`: one run with corpus and training seed N, written to <out_dir>/seed<N>. The vlm profile: seed0."""
+    out_dir: str = "outputs/vlm_pretrain"
+    """Each run's folder: vlm/ (the checkpoint pretrain.vlm_weights loads), metrics.json, held_out.jsonl."""
+    pretrain_dep: str = "lap/model"
+    """A path the pretrain stages depend on (dvc.yaml), so DVC orders them: the vlm profile sets the run's
+    folder; the default names a path pretrain already depends on, which adds nothing to its run."""
+    shards_dir: str = "outputs/shards"
+    """Its tokenizer (<shards_dir>/tokenizers/text) is the one the methods train with: the embedding must match."""
+    num_train_scenes: int = Field(1500, gt=0, le=4096)
+    """Training scenes (8 questions each)."""
+    num_held_out_scenes: int = Field(200, gt=0)
+    """Held-out scenes (none repeats a training layout): the accuracy's questions."""
+    max_objects: int = Field(4, ge=1, le=6)
+    """Cubes per scene: 1 to this many, of distinct colours."""
+    num_steps: int = Field(1200, gt=0)
+    """Optimizer steps."""
+    batch_size: int = Field(32, gt=0)
+    lr: float = Field(3e-3, gt=0)
+    """AdamW peak learning rate (linear warmup, cosine to 0)."""
+    warmup_steps: int = Field(50, ge=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    eval_batch_size: int = Field(100, gt=0)
+    max_answer_tokens: int = Field(24, gt=0)
+    """Greedy decoding stops here (the longest answer, a position in numbers, is ~16 digit-split tokens)."""
+    num_threads: int = Field(2, gt=0)
+    """torch intra-op threads."""
+    log_every: int = Field(50, gt=0)
+
+    @model_validator(mode="after")
+    def _seed_runs(self) -> VlmPretrainConfig:
+        for name in self.runs:
+            if not re.fullmatch(r"seed\d+", name):
+                raise FieldError("runs", f"{name!r}: expected seed<N>")
+        if len(set(self.runs)) != len(self.runs):
+            raise FieldError("runs", f"duplicate runs in {list(self.runs)}")
+        return self
+
+    @staticmethod
+    def run_seed(name: str) -> int:
+        if not re.fullmatch(r"seed\d+", name):
+            raise ValueError(f"vlm_pretrain run {name!r}: expected seed<N>")
+        return int(name[4:])
+
+
 class Params(Section):
     """params.yaml. Each field is one stage's section, in params.yaml's order."""
 
@@ -1274,6 +1326,8 @@ class Params(Section):
     """Pre-training of every method (and the model-size study)."""
     pretrain_seeds: PretrainSeedsConfig = PretrainSeedsConfig()
     """More training seeds of the pretrain stage's methods."""
+    vlm_pretrain: VlmPretrainConfig = VlmPretrainConfig()
+    """The VLM pre-trained on the simulator's vision-language corpus (off by default; the vlm profile)."""
     finetune: FinetuneConfig = FinetuneConfig()
     """Fine-tuning pre-trained checkpoints on a held-out embodiment."""
     sweep: SweepConfig = SweepConfig()

@@ -63,6 +63,7 @@ def finetune_job(
     return make_job(
         params, train, model, stage="finetune", method=pretrained.method, base_dir=base,
         init_checkpoint=str(checkpoint), tags=tags, language_action=lang, lora=cfg.lora,
+        vlm_origin=pretrained.vlm_origin,  # the VLM the pre-trained weights started from
     )  # fmt: skip
 
 

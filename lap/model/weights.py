@@ -8,7 +8,8 @@ Checkpoint keys come in more than one layout: the published one (`language_model
 `vision_tower.vision_model.*`, written by transformers 4) and transformers 5's
 (`vision_tower.*` on disk, `model.language_model.*` in memory). An explicit prefix table first brings
 every key to one canonical layout; an explicit per-key map then names the parameter it fills.
-Loading fails, listing the keys, if any checkpoint key is unused, any VLM parameter is left unfilled
+The vlm_pretrain stage's checkpoints (save_vlm_weights) use the same layout, with lap_vlm.json in place of
+config.json. Loading fails, listing the keys, if any checkpoint key is unused, any VLM parameter is left unfilled
 or any shape differs, and when config.json describes another architecture than the model's.
 """
 
@@ -124,6 +125,8 @@ def load_vlm_weights(model: torch.nn.Module, directory: str | Path) -> dict[str,
     directory = Path(directory)
     if (directory / "config.json").is_file():
         check_architecture(model.config, directory)
+    elif (directory / LAP_VLM_META).is_file():
+        check_lap_architecture(model.config, directory)
     params = dict(model.named_parameters())
     if any(p.is_meta for p in params.values()):
         raise ValueError("load_vlm_weights: the model is on the meta device; build it on a real device first")
@@ -135,6 +138,9 @@ def load_vlm_weights(model: torch.nn.Module, directory: str | Path) -> dict[str,
                 canonical = canonical_key(key)
                 if canonical == "lm_head.weight":
                     lm_head = f.get_tensor(key)
+                elif canonical.startswith(LAP_ONLY) and canonical[len(LAP_ONLY) :] in params:
+                    key_map[canonical] = (canonical[len(LAP_ONLY) :], False)  # filled below, never "missing"
+                    mismatched += _copy(params, canonical[len(LAP_ONLY) :], f.get_tensor(key), key, filled)
                 elif canonical not in key_map:
                     unexpected.append(f"{path.name}:{key}")
                 else:
@@ -157,6 +163,15 @@ def load_vlm_weights(model: torch.nn.Module, directory: str | Path) -> dict[str,
     )
     log.info("loaded %d VLM tensors from %s (%d files)", len(filled), directory, len(files))
     return {"files": [str(p) for p in files], "tensors": len(filled)}
+
+
+def _copy(params: dict[str, torch.nn.Parameter], name: str, tensor: torch.Tensor, key: str, filled: set) -> list[str]:
+    filled.add(name)
+    if tuple(tensor.shape) != tuple(params[name].shape):
+        return [f"{key} {tuple(tensor.shape)} -> {name} {tuple(params[name].shape)}"]
+    with torch.no_grad():
+        params[name].copy_(tensor)
+    return []
 
 
 def raise_if_bad(header: str, problems: Mapping[str, list[str]], *, shown: int = 25) -> None:
@@ -295,3 +310,72 @@ def _global_every(path: Path, text: dict[str, Any]) -> int:
     if types != expected:
         raise ValueError(f"{path}: layer_types must put a global layer every Nth layer, got {types}")
     return every
+
+
+# -- checkpoints of lap's own VLM pre-training (the vlm_pretrain stage) --------------------------------
+
+LAP_ONLY = "lap."
+"""Key prefix of VLM tensors no HF checkpoint has (the CPU presets' keypoint projector): lap's own checkpoints."""
+LAP_VLM_META = "lap_vlm.json"
+"""Written beside model.safetensors by save_vlm_weights: the architecture and what trained it."""
+
+
+def save_vlm_weights(model: torch.nn.Module, directory: str | Path, meta: Mapping[str, Any]) -> Path:
+    """Write the VLM of `model` as model.safetensors in the canonical HF layout load_vlm_weights reads, plus the
+    projector tensors HF has no key for under "lap." (the action expert is left out), and lap_vlm.json (`meta` and
+    the architecture); returns the directory."""
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    params = dict(model.named_parameters())
+    tensors = {
+        key: (params[name].detach().T if transposed else params[name].detach()).contiguous().cpu()
+        for key, (name, transposed) in vlm_key_map(model.config).items()
+    }
+    known = {name for name, _ in vlm_key_map(model.config).values()}
+    for name, p in params.items():  # the VLM's own extras (keypoint projector), never the expert's tensors
+        if name.startswith("projector.") and name not in known:
+            tensors[LAP_ONLY + name] = p.detach().contiguous().cpu()
+    save_file(tensors, str(directory / "model.safetensors"))
+    arch = vlm_architecture(model.config)
+    doc = {"format": "lap.vlm-pretrain/1", "architecture": arch, **meta}
+    (directory / LAP_VLM_META).write_text(json.dumps(doc, indent=1))
+    return directory
+
+
+def vlm_architecture(cfg: ModelConfig) -> dict[str, Any]:
+    """The resolved fields that decide the VLM's tensors (a ModelConfig's own dump keeps only a preset's changes)."""
+    fields = ("family", "vocab_size", "vlm", "vision")
+    values = {k: getattr(cfg, k) for k in fields}
+    return {k: v.model_dump(mode="json") if hasattr(v, "model_dump") else v for k, v in values.items()}
+
+
+def check_lap_architecture(cfg: ModelConfig, directory: str | Path) -> None:
+    """Raise, listing every difference, when lap_vlm.json describes another VLM than `cfg`."""
+    path = Path(directory) / LAP_VLM_META
+    want, have = json.loads(path.read_text())["architecture"], vlm_architecture(cfg)
+    diffs = [f"{k}: checkpoint {want[k]!r}, model {have[k]!r}" for k in want if want[k] != have[k]]
+    if diffs:
+        raise ValueError(f"{path}: architecture differs from the model\n  " + "\n  ".join(diffs))
+
+
+def vlm_weights_digest(directory: str | Path) -> str:
+    """sha256 of a VLM checkpoint's safetensors files (names and bytes, in checkpoint_files order)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for path in checkpoint_files(directory):
+        digest.update(path.name.encode() + b"\0")
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 24), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def vlm_origin(directory: str | Path | None) -> dict[str, str]:
+    """What a run's VLM started from: {"source": "random"}, or the checkpoint's path, sha256 and kind."""
+    if not directory:
+        return {"source": "random"}
+    kind = "lap-vlm-pretrain" if (Path(directory) / LAP_VLM_META).is_file() else "hf"
+    return {"source": kind, "path": str(directory), "sha256": vlm_weights_digest(directory)}

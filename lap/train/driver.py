@@ -107,6 +107,7 @@ def run(
         "step": outcome.step,
         "metrics": outcome.metrics,
         "num_parameters": _num_parameters(job),
+        "vlm": job.vlm_origin,
         "seconds": round(time.monotonic() - started, 1),
         **(extra or {}),
     }

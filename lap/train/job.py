@@ -27,6 +27,7 @@ from lap.config import (
     TrainConfig,
 )
 from lap.files import absolute
+from lap.model import weights
 from lap.model.config import derive
 from lap.types import Tokenizer
 
@@ -60,6 +61,9 @@ class TrainJob(BaseModel):
     """The driver's working directory (the tracking store and relative paths were resolved against it)."""
     tags: dict[str, str] = {}
     """Extra MLflow tags (sweep trial, embodiment, episodes, ...)."""
+    vlm_origin: dict[str, str] = {"source": "random"}
+    """What the VLM started from (train.vlm_weights): {"source": "random"}, or source ("hf" or
+    "lap-vlm-pretrain"), path and sha256 of its weights (lap.model.weights.vlm_origin); fine-tuning inherits it."""
 
     @property
     def run_dir(self) -> Path:
@@ -77,7 +81,7 @@ def base_train_config(cfg: TrainConfig) -> TrainConfig:
 
 
 def resolve_paths(cfg: TrainConfig, base: Path) -> TrainConfig:
-    """shards_dir, tokenizer_dir, storage_path and the fault marker as absolute paths."""
+    """shards_dir, tokenizer_dir, vlm_weights, storage_path and the fault marker as absolute paths."""
     ray = cfg.ray.model_copy(update={"storage_path": absolute(cfg.ray.storage_path, base)})
     fault = cfg.fault
     if fault.marker:
@@ -85,6 +89,8 @@ def resolve_paths(cfg: TrainConfig, base: Path) -> TrainConfig:
     update: dict[str, Any] = {"shards_dir": absolute(cfg.shards_dir, base), "ray": ray, "fault": fault}
     if cfg.tokenizer_dir:
         update["tokenizer_dir"] = absolute(cfg.tokenizer_dir, base)
+    if cfg.vlm_weights:  # the vlm profile's is relative (outputs/vlm_pretrain/...): Ray workers run elsewhere
+        update["vlm_weights"] = absolute(cfg.vlm_weights, base)
     return cfg.model_copy(update=update)
 
 
@@ -164,12 +170,14 @@ def make_job(
     tags: dict[str, str] | None = None,
     language_action: LanguageActionConfig | None = None,
     lora: LoraConfig | None = None,
+    vlm_origin: dict[str, str] | None = None,
 ) -> TrainJob:
     """The resolved job of a run (driver side): paths absolute, vocabulary matched, tracking URI fixed.
 
     The run's language_action is the one its shards were written with (their manifest); `language_action`
     (default: params') must agree with it on every key (shards_language_action). Fine-tuning passes the
-    pre-trained checkpoint's.
+    pre-trained checkpoint's. `vlm_origin` (default: train.vlm_weights' path and hash, or random) names the
+    VLM the weights started from; fine-tuning passes the pre-trained checkpoint's.
 
     `model` already carries the method's variant and overrides. Without run_key the key is
     `<stage>-<method>-<preset>-<fingerprint>` of the whole configuration and the shards manifest:
@@ -190,11 +198,13 @@ def make_job(
     given = language_action or params.language_action
     what = "the pre-trained checkpoint" if language_action is not None else "the params file"
     lang = shards_language_action(Path(train.shards_dir) / "manifest.json", given, what=what)
+    origin = vlm_origin if vlm_origin is not None else weights.vlm_origin(train.vlm_weights)
     if run_key is None:
         manifest = Path(train.shards_dir) / "manifest.json"
         data_id = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else "no-manifest"
         lora_id = [] if lora is None else [lora]  # a full fine-tune keeps the run key it always had
-        config_id = fingerprint(model, train, params.loader, lang, data_id, init_checkpoint, *lora_id)
+        vlm_id = [] if origin["source"] == "random" else [origin["sha256"]]  # the default keeps its run key
+        config_id = fingerprint(model, train, params.loader, lang, data_id, init_checkpoint, *lora_id, *vlm_id)
         run_key = f"{stage}-{method}-{model.preset or 'custom'}-{config_id}"
     return TrainJob(
         stage=stage,
@@ -209,4 +219,5 @@ def make_job(
         lora=lora,
         base_dir=str(base),
         tags=dict(tags or {}),
+        vlm_origin=origin,
     )
