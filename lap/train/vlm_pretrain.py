@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from lap.config import VlmPretrainConfig
+from lap.methods import vla0 as vlm_only
 from lap.model.config import ModelConfig, derive
 from lap.model.vla import LapModel, build_model
 from lap.types import Batch, Tokenizer
@@ -38,7 +39,7 @@ class Row(NamedTuple):
 
 def build_vlm(model: ModelConfig, tokenizer: Tokenizer, *, seed: int) -> LapModel:
     """The VLM of `model` (VLA-0 variant: no expert), with the tokenizer's vocabulary, seeded init."""
-    cfg = derive(model, variant="vla0", vocab_size=tokenizer.vocab_size)
+    cfg = derive(model, variant=vlm_only.METHOD.name, vocab_size=tokenizer.vocab_size)
     torch.manual_seed(seed)
     return build_model(cfg, device="cpu", tokenizer=tokenizer)
 
