@@ -310,6 +310,7 @@ stages:
       - lap/config.py
       - lap/data/__init__.py
       - lap/data/config.py
+      - lap/data/conventions.py
       - lap/data/entries.yaml
       - lap/data/entry.py
       - lap/data/table.py
