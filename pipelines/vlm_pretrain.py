@@ -16,18 +16,21 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from lap.config import Params, VlmPretrainConfig
-from lap.files import absolute
-from lap.model.weights import save_vlm_weights, vlm_weights_digest
-from lap.sim import vl_corpus
-from lap.train import vlm_pretrain
-from lap.train.job import load_text_tokenizer, tokenizer_dir
-from pipelines._stage import entry_point, stage_params, stage_parser
+os.environ.setdefault("MUJOCO_GL", "egl")  # the corpus renders headless; mujoco reads it at import
+
+from lap.config import Params, VlmPretrainConfig  # noqa: E402
+from lap.files import absolute  # noqa: E402
+from lap.model.weights import save_vlm_weights, vlm_weights_digest  # noqa: E402
+from lap.sim import vl_corpus  # noqa: E402
+from lap.train import vlm_pretrain  # noqa: E402
+from lap.train.job import load_text_tokenizer, tokenizer_dir  # noqa: E402
+from pipelines._stage import entry_point, stage_params, stage_parser  # noqa: E402
 
 logger = logging.getLogger("pipelines.vlm_pretrain")
 
