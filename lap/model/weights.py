@@ -146,14 +146,7 @@ def load_vlm_weights(model: torch.nn.Module, directory: str | Path) -> dict[str,
                 else:
                     name, transposed = key_map[canonical]
                     tensor = f.get_tensor(key)
-                    tensor = tensor.T if transposed else tensor
-                    if tuple(tensor.shape) != tuple(params[name].shape):
-                        mismatched.append(f"{key} {tuple(tensor.shape)} -> {name} {tuple(params[name].shape)}")
-                        filled.add(name)  # reported as mismatched, not again as missing
-                        continue
-                    with torch.no_grad():
-                        params[name].copy_(tensor)
-                    filled.add(name)
+                    mismatched += _copy(params, name, tensor.T if transposed else tensor, key, filled)
     if lm_head is not None and not torch.equal(lm_head.to(params["embed.weight"]), params["embed.weight"].detach()):
         mismatched.append("lm_head.weight differs from the token embedding (only tied heads are supported)")
     missing = sorted({name for name, _ in key_map.values()} - filled)
@@ -166,6 +159,8 @@ def load_vlm_weights(model: torch.nn.Module, directory: str | Path) -> dict[str,
 
 
 def _copy(params: dict[str, torch.nn.Parameter], name: str, tensor: torch.Tensor, key: str, filled: set) -> list[str]:
+    """Copy checkpoint `key`'s tensor into parameter `name`; [the mismatch] instead when the shapes differ (then
+    `name` counts as filled: reported as mismatched, not again as missing)."""
     filled.add(name)
     if tuple(tensor.shape) != tuple(params[name].shape):
         return [f"{key} {tuple(tensor.shape)} -> {name} {tuple(params[name].shape)}"]
@@ -328,12 +323,12 @@ def save_vlm_weights(model: torch.nn.Module, directory: str | Path, meta: Mappin
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    params = dict(model.named_parameters())
+    params, key_map = dict(model.named_parameters()), vlm_key_map(model.config)
     tensors = {
         key: (params[name].detach().T if transposed else params[name].detach()).contiguous().cpu()
-        for key, (name, transposed) in vlm_key_map(model.config).items()
+        for key, (name, transposed) in key_map.items()
     }
-    known = {name for name, _ in vlm_key_map(model.config).values()}
+    known = {name for name, _ in key_map.values()}
     for name, p in params.items():  # the VLM's own extras (keypoint projector), never the expert's tensors
         if name.startswith("projector.") and name not in known:
             tensors[LAP_ONLY + name] = p.detach().contiguous().cpu()
