@@ -55,6 +55,7 @@ from lap.sim.config import (  # noqa: F401 (re-exported)
     DemoNoiseConfig,
     SimConfig,
     check_arms_and_tasks,
+    check_fps,
 )
 from lap.sim.embodiments import HELD_OUT_ARMS
 
@@ -837,8 +838,7 @@ class ClosedLoopEvalConfig(Section):
         for name, fps in self.embodiment_fps.items():
             if name not in evaluated:
                 raise FieldError(f"embodiment_fps.{name}", f"{name!r} is not evaluated; expected one of {evaluated}")
-            if fps <= 0 or 500 % fps:
-                raise FieldError(f"embodiment_fps.{name}", f"must be a positive divisor of 500 (physics), got {fps}")
+            check_fps(fps, f"embodiment_fps.{name}")
         return self
 
     def fps_of(self, embodiment: str) -> int:

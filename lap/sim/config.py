@@ -91,6 +91,16 @@ class VarietyConfig(Section):
         return bool(self.grippers) or moves or self.link_colours
 
 
+PHYSICS_HZ = 500
+"""The simulator's physics rate (lap.sim.env.SimEnv: robosuite's 2 ms step): every control rate must divide it."""
+
+
+def check_fps(fps: int, field: str) -> None:
+    """FieldError on `field` unless `fps` is a positive divisor of PHYSICS_HZ."""
+    if fps <= 0 or PHYSICS_HZ % fps:
+        raise FieldError(field, f"fps must divide {PHYSICS_HZ} (the physics rate), got {fps}")
+
+
 class RecordingConfig(Section):
     """One embodiment's own control rate and native action convention (docs/sim.md, "Rates and action
     conventions"): the heterogeneity of a real mixture, which the `sim` table entry standardizes away."""
@@ -103,8 +113,8 @@ class RecordingConfig(Section):
 
     @model_validator(mode="after")
     def _known(self) -> RecordingConfig:
-        if self.fps is not None and 500 % self.fps:
-            raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
+        if self.fps is not None:
+            check_fps(self.fps, "fps")
         if self.action_convention not in ACTION_CONVENTIONS:
             known = ", ".join(ACTION_CONVENTIONS)
             raise FieldError("action_convention", f"unknown convention {self.action_convention!r}; known: {known}")
@@ -156,8 +166,7 @@ class SimConfig(Section):
         check_arms_and_tasks(self, ("training_embodiments", "held_out_embodiments"), what="training and held out")
         if self.image_size % 2:
             raise FieldError("image_size", f"image_size must be even (video), got {self.image_size}")
-        if 500 % self.fps:
-            raise FieldError("fps", f"fps must divide 500 (the physics rate), got {self.fps}")
+        check_fps(self.fps, "fps")
         check_variety_grippers(self.variety, self.training_embodiments, self.held_out_embodiments)
         arms = (*self.training_embodiments, *self.held_out_embodiments)
         for arm in self.recording:

@@ -32,6 +32,7 @@ from lap.language_action.geometry import (
     validate_finite,
 )
 from lap.sim import scenes
+from lap.sim.config import PHYSICS_HZ
 from lap.sim.embodiments import CameraSpec, Embodiment
 from lap.sim.tasks import Task
 
@@ -154,8 +155,8 @@ class SimEnv:
     ):
         if image_size < 8 or image_size % 2:
             raise ValueError(f"image_size must be an even number >= 8, got {image_size}")
-        if not 1 <= fps <= 100 or 500 % fps:
-            raise ValueError(f"fps must divide 500 (the physics runs at 500 Hz), got {fps}")
+        if not 1 <= fps <= 100 or PHYSICS_HZ % fps:
+            raise ValueError(f"fps must divide {PHYSICS_HZ} (the physics rate) and be at most 100, got {fps}")
         self.embodiment, self.task = embodiment, task
         self.image_size, self.fps, self.render, self.execution = image_size, fps, render, execution
         self.raw = scenes.SCENES[task.name](

@@ -286,16 +286,8 @@ def record_block(
             steps += len(frames["action"])
         writer.finalize()
         env = envs.get(nominal(embodiment))  # the catalogue's cameras
-        meta = side_meta(
-            env,
-            held_out=held_out,
-            seed=seed,
-            episode_seeds=seeds,
-            noise=noise,
-            variety=variety,
-            embodiment=embodiment,
-            action_convention=action_convention,
-        )
+        recording = {"noise": noise, "variety": variety, "action_convention": action_convention}
+        meta = side_meta(env, held_out=held_out, seed=seed, episode_seeds=seeds, embodiment=embodiment, **recording)
     except BaseException:
         writer.abort()
         raise

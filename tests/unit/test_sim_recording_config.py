@@ -43,7 +43,7 @@ def test_a_rate_and_convention_per_arm_validate_and_the_closed_loop_follows():
         ({"panda": {"fps": 30}}, None, "sim.recording.panda.fps: fps must divide 500"),
         ({"panda": {"action_convention": "joint_delta"}}, None, "unknown convention 'joint_delta'; known: ee_absolute"),
         ({"nope": {"fps": 20}}, None, "sim.recording.nope: 'nope' is not recorded"),
-        (None, {"panda": 30}, "embodiment_fps.panda: must be a positive divisor of 500"),
+        (None, {"panda": 30}, "embodiment_fps.panda: fps must divide 500"),
         (None, {"jaco": 20}, "embodiment_fps.jaco: 'jaco' is not evaluated"),
         ({"ur5e": {"fps": 20}}, None, "evaluate.closed_loop.embodiment_fps.ur5e (10) must equal the rate sim records"),
         (None, {"ur5e": 20}, "evaluate.closed_loop.embodiment_fps.ur5e (20) must equal the rate sim records it at (10"),

@@ -18,16 +18,18 @@ from lap.data.readers.lerobot_format import EPISODES_DIR
 
 __all__ = ["ACTION_CONVENTION", "ACTION_CONVENTIONS", "COLUMNS", "episode_variety", "variety_lines"]
 
-COLUMNS = {
-    "gripper": "lap/gripper",
-    "wrist_camera_offset_m": "lap/wrist_camera_offset_m",
-    "wrist_camera_tilt_deg": "lap/wrist_camera_tilt_deg",
-    "link_colour_seed": "lap/link_colour_seed",
-    "link_rgba_mean": "lap/link_rgba_mean",
-    "mount_height_m": "lap/mount_height_m",
-    "fps": "lap/fps",
-    "action_convention": "lap/action_convention",
-}
+FIELDS = (
+    "gripper",
+    "wrist_camera_offset_m",
+    "wrist_camera_tilt_deg",
+    "link_colour_seed",
+    "link_rgba_mean",
+    "mount_height_m",
+    "fps",
+    "action_convention",
+)
+"""What each episode records, in meta/episodes/ order."""
+COLUMNS = {field: f"lap/{field}" for field in FIELDS}
 """Field -> meta/episodes/ column."""
 _VECTORS = {"wrist_camera_offset_m": 3, "wrist_camera_tilt_deg": 2, "link_rgba_mean": 4}
 
