@@ -35,6 +35,11 @@ log = logging.getLogger(__name__)
 
 QP_SOLVER = "quadprog"
 """qpsolvers backend of mink.solve_ik (the one the environment installs with mink 0.0.5)."""
+SIM_ORIENTATION_COST = 0.1
+"""orientation_cost of the simulator's arms (sim_arm): 1 rad of rotation error weighs as 10 cm of position error, so
+a target the arm cannot reach (the policy's far-edge targets tilted 30-40 degrees, past the Panda's reach that low)
+gives up orientation before position; a reachable one is solved within both tolerances whatever the weight.
+Chosen on tuning seeds (docs/results.md "Joint-space execution"): the Panda's largest IK residual 73 -> 5 mm."""
 _DROPPED = ("sensors", "pairs", "excludes", "skins", "geoms", "meshes", "hfields", "materials", "textures",
             "actuators", "tendons", "equalities", "keys")  # fmt: skip
 """Model elements IK does not need; dropping them lets a URDF whose meshes are not on disk load, and a scene's
@@ -288,7 +293,7 @@ def chunk_targets(chunk_H7: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, 
     return state[:3] + chunk_H7[:, :3], rot6d_to_matrix(state[3:9]) @ euler_to_matrix(chunk_H7[:, 3:6], "xyz")
 
 
-def sim_arm(env: Any) -> Arm:
+def sim_arm(env: Any, orientation_cost: float = SIM_ORIENTATION_COST) -> Arm:
     """The Arm of a simulated arm (lap.sim.env.SimEnv with execution "joint"): env.kinematics()'s compiled scene
     MJCF, only the arm's joints movable, its grip site as end effector and its base body as base."""
     import tempfile
@@ -298,5 +303,6 @@ def sim_arm(env: Any) -> Arm:
         path = Path(tmp) / "scene.xml"
         path.write_text(kin["xml"])
         cfg = RobotConfig(model=str(path), end_effector=kin["end_effector"], joints=kin["joints"], base=kin["base"],
-                          fps=kin["fps"], max_joint_velocity=kin["max_joint_velocity"])  # fmt: skip
+                          fps=kin["fps"], max_joint_velocity=kin["max_joint_velocity"],
+                          orientation_cost=orientation_cost)  # fmt: skip
         return Arm(cfg)

@@ -47,11 +47,15 @@ IK_ITERATIONS, IK_DAMPING = 200, 0.05
 """The start pose's inverse kinematics: damped least squares steps and damping."""
 EXECUTIONS = ("osc", "joint")
 """How the arm is driven: robosuite's OSC_POSE on end-effector targets, or JOINT_POSITION on IK joint targets."""
-JOINT_KP = 2500.0
+JOINT_KP = 1000.0
 """Stiffness of the joint position controller, 1/s^2: robosuite multiplies kp * error - kd * velocity by the arm's
-mass matrix (computed torque), so one value gives every arm the same closed-loop dynamics, natural frequency
-sqrt(kp) = 50 rad/s (critically damped: after one 0.1 s control period at 10 fps a joint is ~4% short of its
-target). OSC's kp 150 lags a moving target by centimetres; the joint loop has to track within millimetres."""
+mass matrix (computed torque), so one value gives every arm the same closed-loop dynamics while no actuator
+saturates, natural frequency sqrt(kp) = 31.6 rad/s (critically damped: a step target is ~18% short after one 0.1 s
+control period at 10 fps, a steady motion lags by 2 / sqrt(kp) = 63 ms). kp 2500 (~4% short) asks the Panda's
+actuators for kp * step rad/s^2, where their torque limits over the inertia allow 10-16 rad/s^2 at the start pose
+(joints 1, 2, 6, 7; the UR5e's 22-64): on a policy's 3-5 cm steps they sat at their limits and the arm under- then
+overshot by up to 37 mm. Of 500, 1000, 1500 and 2500 on tuning seeds, 1000 gave the smallest largest error
+(docs/results.md "Joint-space execution")."""
 JOINT_DAMPING_RATIO = 1.0
 """Critical damping of the joint position controller (kd = 2 sqrt(kp) damping_ratio)."""
 JOINT_MAX_VELOCITY = 2.0
@@ -123,7 +127,7 @@ def controller_config(embodiment: Embodiment, execution: str = "osc") -> dict:
             "kp": JOINT_KP,
             "damping_ratio": JOINT_DAMPING_RATIO,
             "qpos_limits": None,
-            "interpolation": None,
+            "interpolation": None,  # robosuite 1.5.2's "linear" holds the previous target until the period's end
             "ramp_ratio": 0.2,
             "gripper": arm["gripper"],
         }

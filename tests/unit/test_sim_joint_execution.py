@@ -13,16 +13,19 @@ OSC_MAIN = {  # the scripted expert on panda/lift, 4 actions per query, 10 s: ma
     0: (True, 46, [0.6106208329289712, 0.009068767563090328, -0.06001783313787801]),
     1: (True, 37, [0.5370254562260477, 0.018049917946222502, -0.05862974407352972]),
 }
+FAR_TILTED = ((0.70, 0.0, -0.08), (40.0, 0.0, 0.0))
+"""A target past the Panda's reach: the far edge of the table box, low, the gripper tilted 40 degrees (x, y, z
+Euler angles from the start rotation), as the policy's targets after a missed grasp."""
 
 
-def _env(execution: str):
+def _env(execution: str, arm: str = "panda"):
     from lap.serve.ik import sim_arm
     from lap.sim.embodiments import EMBODIMENTS
     from lap.sim.env import SimEnv
     from lap.sim.tasks import TASKS
 
     ik = sim_arm if execution == "joint" else None
-    return SimEnv(EMBODIMENTS["panda"], TASKS["lift"], render=False, execution=execution, ik=ik)
+    return SimEnv(EMBODIMENTS[arm], TASKS["lift"], render=False, execution=execution, ik=ik)
 
 
 def _trial(env, seed: int, *, track: bool = False):
@@ -32,10 +35,11 @@ def _trial(env, seed: int, *, track: bool = False):
     return run_trial(env, ScriptedPolicy(), seed=seed, actions_per_query=4, time_limit_s=10.0, track=track)
 
 
-def test_the_scripted_expert_lifts_the_cube_in_joint_execution_and_tracks_its_path():
-    with _env("joint") as env:
+@pytest.mark.parametrize("arm, num_joints", [("panda", 7), ("ur5e", 6)])
+def test_the_scripted_expert_lifts_the_cube_in_joint_execution_and_tracks_its_path(arm, num_joints):
+    with _env("joint", arm) as env:
         outcome = _trial(env, 0)
-        assert env.arm is not None and env.arm.num_joints == 7
+        assert env.arm is not None and env.arm.num_joints == num_joints
     assert outcome.success
     t = outcome.tracking
     assert t is not None and t.steps == outcome.steps
@@ -97,6 +101,7 @@ def test_the_joint_controller_config_and_its_errors():
 
     arm = controller_config(EMBODIMENTS["ur5e"], "joint")["body_parts"]["right"]
     assert (arm["type"], arm["input_type"], arm["kp"]) == ("JOINT_POSITION", "absolute", JOINT_KP)
+    assert arm["interpolation"] is None  # robosuite's "linear" is no ramp (the interpolation test below)
     assert controller_config(EMBODIMENTS["ur5e"])["body_parts"]["right"]["type"] == "OSC_POSE"
     with pytest.raises(ValueError, match="execution must be one of osc, joint"):
         controller_config(EMBODIMENTS["panda"], "ik")
@@ -144,3 +149,35 @@ def test_the_table_box_keeps_the_grip_site_off_the_table_and_holds_every_start()
         assert high[2] == 1.5
     finally:
         env.close()
+
+
+def test_robosuites_linear_interpolation_holds_the_previous_joint_target_for_most_of_the_period():
+    """Why the joint controller runs without robosuite's interpolation (lap.sim.env.controller_config): robosuite
+    1.5.2's LinearInterpolator never advances its start (step i gives start + (goal - start) / (N - i)), so the
+    target stays near the previous one and jumps to the new one in the period's last steps, just before the end
+    of the period, where the tracking is measured."""
+    from robosuite.utils.traj_utils import LinearInterpolator
+
+    ramp = LinearInterpolator(ndim=1, controller_freq=500, policy_freq=10, ramp_ratio=1.0)
+    ramp.set_states(dim=1)
+    ramp.set_goal(np.zeros(1))
+    ramp.set_goal(np.ones(1))
+    path = [float(ramp.get_interpolated_goal()[0]) for _ in range(50)]
+    assert path[24] < 0.05 and path[44] < 0.2 and path[-1] == 1.0  # a linear ramp: 0.5, 0.9, 1
+
+
+def test_the_sim_ik_gives_up_orientation_before_position_on_an_unreachable_target():
+    from lap.language_action.geometry import euler_to_matrix
+    from lap.serve.ik import SIM_ORIENTATION_COST, sim_arm
+
+    with _env("joint") as env:
+        obs = env.reset(0)
+        q0 = env.arm.clip_start(env.joints())
+        pos_H3 = np.tile(FAR_TILTED[0], (10, 1))
+        rot_H33 = np.tile(obs.ee_rot @ euler_to_matrix(np.radians(FAR_TILTED[1]), "xyz"), (10, 1, 1))
+        position_first = env.arm.solve(q0, pos_H3, rot_H33)
+        even = sim_arm(env, orientation_cost=1.0).solve(q0, pos_H3, rot_H33)
+        assert env.arm.cfg.orientation_cost == SIM_ORIENTATION_COST
+    assert even.position_error_m_H[-1] > 0.05  # out of the Panda's reach with that orientation: 72 mm
+    assert position_first.position_error_m_H[-1] < 0.25 * even.position_error_m_H[-1]  # 12 mm, 15 degrees off
+    assert position_first.rotation_error_rad_H[-1] > even.rotation_error_rad_H[-1]
