@@ -193,6 +193,7 @@ serve:
   compile_mode: default         # reduce-overhead adds CUDA graphs
   use_ema: true                 # serve the checkpoint's EMA weights
   num_steps: 10                 # Euler steps per chunk (reference: 10)
+  rtc_beta: 5.0                 # real-time chunking's guidance clip (the paper's 5; 0: no guidance)
   use_cache: true               # prefix encoded once per request, denoised against its KV cache
   decode_text: false            # also return the greedy language-action text (slower)
   allow_request_decode_text: false  # may a request switch decode_text on (the most expensive path)
@@ -291,6 +292,7 @@ evaluate:
     fps: 10                     # must equal sim.fps (checked)
     embodiment_fps: {}          # arm -> its own control rate (off: fps); must equal sim.recording's (checked)
     flow_steps: 10
+    rtc_beta: 5.0               # rtc guidance clip of benchmarks/rtc.py's trials (serve.rtc_beta)
     frame: base
     jpeg_quality: 95            # must equal shards.jpeg_quality (checked)
     safety:                     # the policy server's limits

@@ -4,7 +4,8 @@ For each flow checkpoint, N paired trials (the same seeds, from 100000, and the 
 Panda lift for each delay d (control steps) and mode (lap/sim/async_run.py: sync, naive, ensemble, rtc), through
 the serving path in process (lap.eval.closed_loop.chunk_policy: params.yaml's evaluate.closed_loop settings, 64 px,
 10 Hz, 10 flow steps). Jerk is the mean |third difference| of the commanded positions at chunk switches (m/s^3);
-"late" counts held steps (the next chunk had not arrived).
+"late" counts held steps (the next chunk had not arrived). --beta sets rtc's guidance clip
+(evaluate.closed_loop.rtc_beta, default 5: the paper's; validated as params.yaml's), recorded as rtc_beta in rtc.json.
 
 Cells are split into blocks of --block-trials trials, run as tasks (lap.tasks.run_tasks, --executor ray or local,
 --num-cpus cores): a worker loads each checkpoint once (lap.eval.closed_loop._loaded) and keeps its SimEnv open
@@ -51,7 +52,7 @@ import_robosuite_quietly()
 
 import numpy as np  # noqa: E402
 
-from lap.config import load_params  # noqa: E402
+from lap.config import apply_overrides, load_params  # noqa: E402
 from lap.eval.paired import paired_outcomes  # noqa: E402
 from lap.sim.async_run import MODES, async_rollout  # noqa: E402
 
@@ -220,18 +221,25 @@ def main() -> None:
     parser.add_argument("--block-trials", type=int, default=5, help="Trials per task.")
     parser.add_argument("--executor", choices=("ray", "local"), default="ray")
     parser.add_argument("--num-cpus", type=int, default=os.cpu_count(), help="Cores of the local Ray instance.")
+    parser.add_argument(
+        "--beta", type=float, default=None, help="rtc's guidance clip (evaluate.closed_loop.rtc_beta, >= 0)."
+    )
     parser.add_argument("--out", default="outputs/benchmarks/rtc", help="Folder of rtc.json.")
     args = parser.parse_args()
     from lap.sim.tasks import TASKS
 
-    cfg = load_params().evaluate.closed_loop
+    params = load_params()
+    if args.beta is not None:  # validated as params.yaml's: a negative beta names evaluate.closed_loop.rtc_beta
+        params = apply_overrides(params, [f"evaluate.closed_loop.rtc_beta={args.beta!r}"])
+    cfg = params.evaluate.closed_loop
     task = TASKS[args.task]
     max_steps = args.max_steps or round(task.time_limit_s * cfg.fps)
     checkpoints = [c for p in args.checkpoints for c in (sorted(glob.glob(p)) or [p])]
     modes = ["sync"] + [m for m in args.modes if m != "sync"]  # the reference of every paired difference
     apq = cfg.trials.actions_per_query
     print(f"{args.embodiment}/{args.task}, {args.trials} paired trials from seed {args.first_seed}, "
-          f"{apq} actions per query (interval max(that, d)), {max_steps} steps max")  # fmt: skip
+          f"{apq} actions per query (interval max(that, d)), {max_steps} steps max, "
+          f"rtc beta {cfg.rtc_beta:g}")  # fmt: skip
     blocks = plan(checkpoints, modes, args.delays, first_seed=args.first_seed, trials=args.trials,
                   block_trials=args.block_trials, embodiment=args.embodiment, task=args.task, max_steps=max_steps,
                   cfg=cfg)  # fmt: skip
@@ -245,7 +253,8 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     record = {
-        "args": vars(args), "margin": MARGIN, "wall_s": wall, "num_trials_run": trials, "tables": rows,
+        "args": vars(args), "rtc_beta": cfg.rtc_beta, "margin": MARGIN, "wall_s": wall, "num_trials_run": trials,
+        "tables": rows,
         "trials": [{"checkpoint": c, "mode": m, "delay": d, "outcomes": o} for (c, m, d), o in cells.items()],
     }  # fmt: skip
     (out / "rtc.json").write_text(json.dumps(record, indent=1, default=float))

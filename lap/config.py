@@ -262,6 +262,10 @@ class ServeConfig(Section):
     """Serve the EMA weights of the checkpoint (the raw weights when false or when it has none)."""
     num_steps: int = Field(10, ge=1)
     """Euler steps of the flow from noise to actions (reference: 10)."""
+    rtc_beta: float = Field(5.0, ge=0)
+    """Real-time chunking's guidance clip beta: the largest weight c(t) = min(beta, ...) of the pull toward the
+    previous chunk on each Euler step of a request with an `rtc` field (lap/model/guidance.py; 5, the paper's,
+    is lap.model.guidance.DEFAULT_BETA). 0: no guidance. Requests without `rtc` are unaffected."""
     use_cache: bool = True
     """Encode the prefix (images + prompt) once per request and denoise against its key/value cache."""
     decode_text: bool = False
@@ -824,6 +828,9 @@ class ClosedLoopEvalConfig(Section):
     sim.recording records it at (Params checks). An embodiment not listed runs at fps (the default: none listed)."""
     flow_steps: int = Field(10, gt=0)
     """Euler steps per predicted chunk."""
+    rtc_beta: float = Field(5.0, ge=0)
+    """Real-time chunking's guidance clip beta for the asynchronous rtc trials (lap/sim/async_run.py,
+    benchmarks/rtc.py), passed to the server as serve.rtc_beta; 5, the paper's (lap.model.guidance.DEFAULT_BETA)."""
     frame: Literal["base", "end_effector"] = "base"
     """Frame named in the prompt (the reference's DROID client names none, so base)."""
     jpeg_quality: int = Field(95, ge=1, le=100)

@@ -120,6 +120,7 @@ def chunk_policy(policy: EvalPolicy, cfg: ClosedLoopEvalConfig, lang: LanguageAc
     serve = ServeConfig(
         device="cpu" if next(policy.model.parameters()).device.type == "cpu" else "cuda",
         num_steps=cfg.flow_steps,
+        rtc_beta=cfg.rtc_beta,
         default_frame=cfg.frame,
         jpeg_quality=cfg.jpeg_quality,
         safety=cfg.safety,

@@ -34,6 +34,8 @@ import torch
 from torch import Tensor
 
 DEFAULT_BETA = 5.0
+"""The guidance clip beta of the paper: c(t) is at most this (serve.rtc_beta and evaluate.closed_loop.rtc_beta
+default to it)."""
 
 
 @dataclasses.dataclass(frozen=True)

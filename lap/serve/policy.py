@@ -42,7 +42,7 @@ from lap.language_action import (
 from lap.methods import registry as methods
 from lap.methods.lap import LapText
 from lap.methods.pi0 import NoTarget
-from lap.model.guidance import DEFAULT_BETA, FlowGuide, soft_mask
+from lap.model.guidance import FlowGuide, soft_mask
 from lap.serve.ik import Arm, chunk_targets
 from lap.serve.protocol import PROTOCOL_VERSION, RequestError, ServeError
 from lap.serve.request import Query, Rtc, example_request, parse_request
@@ -381,7 +381,7 @@ class LapPolicy:
                 target_BAD[b, : len(prev_K7)] = normalize(prev_K7, self.norm["actions"])
                 weight_BA[b] = soft_mask(horizon, q.rtc.delay_steps, len(prev_K7))
         target = torch.from_numpy(target_BAD).to(self.device)
-        return FlowGuide(target, weight_BA.to(self.device), beta=DEFAULT_BETA)
+        return FlowGuide(target, weight_BA.to(self.device), beta=self.cfg.rtc_beta)
 
     def _run(self, queries: Sequence[Query], batches: Sequence[Batch]) -> tuple[np.ndarray, dict[int, str]]:
         guide = None if self.method.answer_chunks is not None else self._guide(queries)

@@ -46,6 +46,19 @@ def test_overrides_revalidate(repo_root):
         config.apply_overrides(params, ["language_action.rotation_step_deg=0"])
 
 
+@pytest.mark.parametrize("key", ["serve.rtc_beta", "evaluate.closed_loop.rtc_beta"])
+def test_a_negative_rtc_beta_names_its_key(repo_root, key):
+    params = config.load_params(repo_root / "params.yaml")
+    with pytest.raises(config.ConfigError, match=rf"{key}: must be >= 0, got -1"):
+        config.apply_overrides(params, [f"{key}=-1"])
+
+
+def test_rtc_beta_defaults_to_the_papers_clip():
+    from lap.model.guidance import DEFAULT_BETA
+
+    assert config.ServeConfig().rtc_beta == config.ClosedLoopEvalConfig().rtc_beta == DEFAULT_BETA == 5.0
+
+
 def test_cli_config_check_fails_with_key_path(tmp_path, repo_root):
     raw = yaml.safe_load((repo_root / "params.yaml").read_text())
     raw["language_action"]["state_bins"] = 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -54,6 +56,37 @@ def test_guided_chunks_start_where_the_previous_chunk_goes(policy):
     err_unguided = np.abs(unguided[:delay] - rest[:delay]).mean()
     err_guided = np.abs(guided[:delay] - rest[:delay]).mean()
     assert err_guided < 0.5 * err_unguided, (err_guided, err_unguided)
+
+
+def test_serve_rtc_beta_is_the_guides_clip(policy, monkeypatch):
+    import lap.serve.policy as served
+
+    clips = []
+    real = served.FlowGuide
+    monkeypatch.setattr(served, "FlowGuide", lambda *args, **kw: clips.append(kw["beta"]) or real(*args, **kw))
+    prev = policy.infer(example_request(policy.metadata, seed=0))["actions"][4:]
+    policy.infer(_rtc_request(policy, 1, prev, EXAMPLE_STATE, 2))
+    unclipped = tiny_policy(serve_config(rtc_beta=0.0))  # the same weights (seed 0), no guidance
+    unclipped.infer(_rtc_request(unclipped, 1, prev, EXAMPLE_STATE, 2))
+    assert clips == [5.0, 0.0]
+
+
+def test_rtc_beta_zero_samples_the_unguided_chunk():
+    policy = tiny_policy(serve_config(rtc_beta=0.0))
+    prev = policy.infer(example_request(policy.metadata, seed=0))["actions"][4:]
+    unguided = policy.infer(example_request(policy.metadata, seed=1))["actions"]
+    guided = policy.infer(_rtc_request(policy, 1, prev, EXAMPLE_STATE, 3))["actions"]
+    np.testing.assert_allclose(guided, unguided, atol=1e-6, rtol=0)
+
+
+def test_the_closed_loop_chunk_policy_serves_its_rtc_beta():
+    from lap.config import ClosedLoopEvalConfig
+    from lap.eval.closed_loop import chunk_policy
+
+    tiny = tiny_policy()
+    loaded = SimpleNamespace(model=tiny.model, tokenizer=tiny.tokenizer, norm_stats=tiny.norm)
+    chunks = chunk_policy(loaded, ClosedLoopEvalConfig(rtc_beta=12.5), tiny.lang, "lap")
+    assert chunks.infer.__self__.cfg.rtc_beta == 12.5
 
 
 def test_requests_without_rtc_are_unchanged_in_a_batch_with_rtc(policy):
